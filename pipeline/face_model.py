@@ -160,4 +160,4 @@ def load_face_model(out_dir: Path | str) -> FaceModel:
         landmarks = {str(k): np.asarray(p, dtype=np.float64) for k, p in lm_doc["landmarks"].items()}
     except (ValueError, KeyError, TypeError) as exc:
         raise FaceModelError(f"{out / LANDMARKS_NAME}: malformed ({exc})") from exc
-    return FaceModel(v, f, uv, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), landmarks)
+    return FaceModel(v, f, uv, np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8), landmarks)
