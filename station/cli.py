@@ -27,7 +27,8 @@ EXIT_INTERRUPTED = 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="station", description="Face-scanning station: capture, reconstruct, animate.")
+    parser = argparse.ArgumentParser(prog="station",
+                                     description="Face-scanning station: capture, reconstruct, animate.")
     parser.add_argument("--version", action="version", version=f"station {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
