@@ -231,11 +231,11 @@ def evaluate_view(range_mm: F32 | F64, rgb: NDArray[np.uint8], K: Intrinsics, fo
         reason = ("no face was seen: nothing large enough in front of the scanner "
                   "(check that the subject sits on the turntable facing the scanner)")
         nan = float("nan")
-        gates = tuple(GateResult(n, nan, t, u, False, reason) for n, t, u in (
+        none_seen = tuple(GateResult(n, nan, t, u, False, reason) for n, t, u in (
             ("valid_fraction", th.min_valid_fraction, ""), ("largest_hole", th.max_hole_mm2, "mm²"),
             ("depth_noise", th.max_noise_mm, "mm"), ("standoff", th.standoff_min_mm, "mm"),
             ("focus", th.max_focus_error_mm, "mm"), ("exposure", th.max_clipped_fraction, "")))
-        return QualityReport(gates, 0, nan)
+        return QualityReport(none_seen, 0, nan)
 
     z_med = float(np.median(range_mm[component]))
     valid_frac = float(component.sum()) / float(region.sum())
