@@ -1,0 +1,284 @@
+"""Session format v1: round trip, every rejected bad input with its message, and crash atomicity."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from pipeline.errors import SessionFormatError
+from pipeline.session_format import SessionWriter, read_session, validate_session
+from tests.session_fixtures import SCALE_MM, make_session, plane_view
+
+
+def edit_manifest(root: Path, change: Callable[[dict[str, Any]], None]) -> None:
+    m = json.loads((root / "session.json").read_text())
+    change(m)
+    (root / "session.json").write_text(json.dumps(m))
+
+
+def expect_error(root: Path, fragment: str) -> None:
+    with pytest.raises(SessionFormatError) as info:
+        read_session(root)
+    assert fragment in str(info.value), str(info.value)
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    s = read_session(root)
+    assert [v.name for v in s.accepted_views()] == ["right45", "front", "left45"]
+    assert s.manifest["devices"]["turntable"].startswith("Grbl 1.1h")
+    for i, v in enumerate(s.accepted_views()):
+        cap = plane_view(v.name, v.planned_angle_deg, i)
+        assert np.array_equal(s.load_range_counts(v), cap.range_counts)
+        assert np.array_equal(s.load_rgb(v), cap.rgb)
+        mm = s.load_range_mm(v)
+        valid = cap.range_counts > 0
+        assert np.isnan(mm[~valid]).all() and not np.isnan(mm[valid]).any()
+        np.testing.assert_array_equal(mm[valid], np.float32(488.0 + SCALE_MM * cap.range_counts[valid]))
+        assert v.landmarks == {"nose_tip": (200.0, 190.5), "chin": (201.0, 330.0)}
+        assert v.landmark_source == "operator"
+        assert v.measured_angle_deg == pytest.approx(v.planned_angle_deg + 0.002)
+    assert s.calibration.axis_point_mm == (0.0, 0.0, 1000.0)
+
+
+def test_attachments_provenance_and_unknown_fields_survive_rewrite(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=1)
+    edit_manifest(root, lambda m: m.update(vendor_extension={"kept": True}))
+    edit_manifest(root, lambda m: m["views"][0].update(x_custom=[1, 2]))
+    with SessionWriter.open(root) as w:
+        w.add_attachment("truth/front.npz", b"truth-bytes", kind="simulator-truth")
+        w.add_provenance("merge", {"voxel_mm": 0.5}, {"views/front-1/range.png": "0" * 64}, ["out/face.ply"])
+        w.set_view_status("right45-1", "rejected", "the subject moved 4 mm during the scan")
+        w.mark_complete()
+    s = read_session(root)
+    assert s.manifest["vendor_extension"] == {"kept": True}
+    assert s.manifest["views"][0]["x_custom"] == [1, 2]
+    assert s.attachments("simulator-truth") == ["truth/front.npz"]
+    assert s.path("truth/front.npz").read_bytes() == b"truth-bytes"
+    assert s.manifest["provenance"][0]["stage"] == "merge"
+    assert s.views[0].status == "rejected" and "moved 4 mm" in s.views[0].reason
+    assert s.accepted_views() == [] and s.manifest["state"] == "complete"
+
+
+def test_retake_gets_next_attempt_and_only_one_accepted(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=2)
+    with SessionWriter.open(root) as w:
+        with pytest.raises(SessionFormatError, match="already has an accepted attempt"):
+            w.add_view(plane_view("front", 0.0, 9))
+        w.set_view_status("front-1", "retaken", "largest hole 900 mm² is above 400 mm²")
+        assert w.add_view(plane_view("front", 0.0, 9)) == "front-2"
+    s = read_session(root)
+    assert [v.id for v in s.accepted_views()] == ["right45-1", "front-2"]
+
+
+def test_second_writer_is_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=1)
+    with SessionWriter.open(root), pytest.raises(SessionFormatError, match="another station process"):
+        SessionWriter.open(root)
+
+
+def test_create_refuses_existing_session(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=1)
+    with pytest.raises(SessionFormatError, match="already holds a session"):
+        make_session(root)
+
+
+# ---------------------------------------------------------------------------- bad input, one message each
+
+def test_missing_manifest(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    expect_error(tmp_path / "empty", "session.json is missing")
+
+
+def test_manifest_not_json(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=1)
+    (root / "session.json").write_text("{not json")
+    expect_error(root, "session.json is not valid JSON")
+
+
+def test_missing_file_is_named(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    (root / "views/front-1/rgb.png").unlink()
+    expect_error(root, "files: views/front-1/rgb.png is missing")
+
+
+def test_wrong_checksum_is_named(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    p = root / "views/left45-1/range.png"
+    data = bytearray(p.read_bytes())
+    data[-20] ^= 0xFF
+    p.write_bytes(bytes(data))
+    expect_error(root, "views/left45-1/range.png has a wrong sha256 checksum")
+
+
+def test_truncated_file_is_named(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    p = root / "views/front-1/range.png"
+    p.write_bytes(p.read_bytes()[:100])
+    expect_error(root, "views/front-1/range.png is 100 bytes but the manifest says")
+
+
+def test_field_out_of_range_is_named(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][1].update(planned_angle_deg=400))
+    expect_error(root, "views[1].planned_angle_deg: 400 is greater than the maximum of 360")
+
+
+def test_unknown_status_is_named(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][0].update(status="maybe"))
+    expect_error(root, "views[0].status: 'maybe' is not one of")
+
+
+def test_newer_major_version_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m.update(format_version="2.0"))
+    expect_error(root, "session format 2.0 is newer than this station reads (1.x); upgrade facescan-station")
+
+
+def test_newer_minor_version_accepted(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m.update(format_version="1.7"))
+    assert read_session(root).manifest["format_version"] == "1.7"
+
+
+@pytest.mark.parametrize("bad", ["../outside.png", "views/../../outside.png"])
+def test_path_traversal_refused(tmp_path: Path, bad: str) -> None:
+    root = make_session(tmp_path / "s")
+
+    def change(m: dict[str, Any]) -> None:
+        m["files"][bad] = m["files"].pop("views/front-1/rgb.png")
+        m["views"][1]["rgb"]["file"] = bad
+    edit_manifest(root, change)
+    expect_error(root, f"file name {bad!r} leaves the session")
+
+
+def test_absolute_path_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["files"].update({"/etc/passwd": {"size": 1, "sha256": "0" * 64}}))
+    expect_error(root, "'/etc/passwd' is absolute")
+
+
+def test_symlink_out_of_session_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    outside = tmp_path / "outside.png"
+    target = root / "views/front-1/rgb.png"
+    outside.write_bytes(target.read_bytes())
+    target.unlink()
+    target.symlink_to(outside)
+    expect_error(root, "'views/front-1/rgb.png' is a symlink that points outside the session")
+
+
+def test_absurd_dimensions_refused_before_allocation(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][0]["range"].update(width=100000, height=100000))
+    expect_error(root, "views[0].range.height: 100000 is greater than the maximum of 2048")
+
+
+def test_png_header_disagreeing_with_manifest_refused_before_decoding(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    s = read_session(root)
+    v = s.accepted_views()[0]
+    p = root / v.rgb_file
+    data = bytearray(p.read_bytes())
+    data[16:24] = (60000).to_bytes(4, "big") + (60000).to_bytes(4, "big")  # IHDR claims 60000×60000
+    p.write_bytes(bytes(data))
+    with pytest.raises(SessionFormatError, match="is 60000x60000 pixels but the manifest says 400x400"):
+        read_session(root, verify=False).load_rgb(v)
+
+
+def test_rgb_must_be_registered_to_range(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][2]["rgb"].update(width=640))
+    expect_error(root, "rgb is 640x400 but must be twice the range size (400x400)")
+
+
+def test_landmark_outside_image_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][0]["landmarks"]["points"].update(chin=[450.0, 10.0]))
+    expect_error(root, "landmark chin at (450, 10) is outside the 400x400 RGB image")
+
+
+def test_two_accepted_views_of_one_name_refused(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s")
+    edit_manifest(root, lambda m: m["views"][2].update(name="front"))
+    expect_error(root, "a second accepted view named 'front'")
+
+
+def test_writer_rejects_bad_arrays(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=0)
+    cap = plane_view("front", 0.0, 1)
+    cap.rgb = cap.rgb[:300]
+    with SessionWriter.open(root) as w, pytest.raises(SessionFormatError, match=r"rgb must be uint8 \(400, 400, 3\)"):
+        w.add_view(cap)
+    assert read_session(root).views == []
+
+
+def test_unlisted_view_folder_is_ignored_with_warning(tmp_path: Path) -> None:
+    root = make_session(tmp_path / "s", views=1)
+    (root / "views/front-1").mkdir()
+    report = validate_session(root)
+    assert report.ok
+    assert any("views/front-1 is not listed in the manifest" in w for w in report.warnings)
+    with SessionWriter.open(root) as w:
+        assert w.add_view(plane_view("front", 0.0, 3)) == "front-2"
+
+
+# ---------------------------------------------------------------------------- atomicity under SIGKILL
+
+WRITER = """
+import sys
+from pathlib import Path
+from pipeline.session_format import SessionWriter
+from tests.session_fixtures import make_session, plane_view
+root = Path(sys.argv[1])
+if not (root / "session.json").exists():
+    make_session(root, views=0)
+w = SessionWriter.open(root)
+for v in w.session().accepted_views():  # killed before the status update last time
+    w.set_view_status(v.id, "retaken", "interrupted")
+i = 0
+while True:
+    i += 1
+    name = "front"
+    vid = w.add_view(plane_view(name, 0.0, i))
+    w.set_landmarks(vid, {"nose_tip": (10.0 + i, 20.0)}, "operator")
+    w.set_view_status(vid, "retaken", f"attempt {i}")
+"""
+
+
+def test_sigkill_at_random_moments_leaves_a_consistent_session(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    rng = random.Random(1234)
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    listed_before = 0
+    kills = 0
+    for _ in range(15):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(root)], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(rng.uniform(0.3, 1.2))
+        if proc.poll() is not None:
+            pytest.fail(f"writer exited early: {proc.stderr.read().decode() if proc.stderr else ''}")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        kills += 1
+        if not (root / "session.json").exists():
+            continue
+        s = read_session(root)  # every listed file is present with a matching checksum
+        for v in s.views:
+            assert s.load_range_counts(v).shape == (200, 200)
+            assert s.load_rgb(v).shape == (400, 400, 3)
+        assert len(s.views) >= listed_before, "a view that was listed disappeared"
+        listed_before = len(s.views)
+    assert kills == 15 and listed_before > 0
