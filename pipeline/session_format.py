@@ -90,7 +90,8 @@ class Calibration:
             "source": self.source,
             "created": self.created,
             "range_intrinsics": self.range_intrinsics.to_dict(),
-            "turntable_axis": {"point_mm": list(self.axis_point_mm), "direction": list(self.axis_direction)},
+            "turntable_axis": {"point_mm": [float(x) for x in self.axis_point_mm],
+                               "direction": [float(x) for x in self.axis_direction]},
             "residuals": dict(self.residuals),
         }
 

@@ -38,7 +38,8 @@ def _packages() -> Check:
     if missing:
         return Check("packages", False, detail + f"; missing: {', '.join(missing)}",
                      "pip install -e . (from the project folder) to install the declared dependencies")
-    return Check("packages", sys.version_info >= (3, 11), detail, "use Python 3.11 or newer")
+    ok = sys.version_info >= (3, 11)
+    return Check("packages", ok, detail, "" if ok else "use Python 3.11 or newer")
 
 
 def _libusb() -> Check:
