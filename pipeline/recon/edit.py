@@ -1,0 +1,153 @@
+"""Stage 5: model editing (paper Fig. 5) on the fused spherical height field.
+
+- small disconnected islands are removed;
+- gaps between components are bridged (morphological closing of the covered cells);
+- every hole not connected to the outside is filled by growing the mesh into it cell by cell
+  (grid triangles in the (φ, ψ) domain, so no new triangle can overlap another there; each new
+  triangle is also checked in 3-D to face outwards) and the new radii are faired by minimising the
+  squared Laplacian (thin-plate energy) with the measured ring around the hole held fixed, so
+  a patch continues the surrounding curvature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.sparse.linalg import spsolve
+
+from pipeline.recon.merge import SphereGrid, grid_mesh
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class EditConfig:
+    """min_island_mm2: components smaller than this area are removed; gap_mm: gaps up to about twice
+    this wide are bridged; max_hole_mm2: larger holes are reported but still filled."""
+
+    min_island_mm2: float = 150.0
+    gap_mm: float = 2.5
+    max_hole_mm2: float = 4000.0
+
+
+@dataclass
+class EditResult:
+    grid: SphereGrid
+    report: dict[str, object]
+
+
+def _disk(radius: int) -> NDArray[np.bool_]:
+    y, x = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    return np.asarray(x * x + y * y <= radius * radius)
+
+
+def fair_fill(radius: F64, unknown: NDArray[np.bool_]) -> F64:
+    """Fill ``unknown`` cells of ``radius`` minimising Σ(Δr)² (5-point Laplacian) with all other finite
+    cells fixed. Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
+    out = radius.copy()
+    if not unknown.any():
+        return out
+    h, w = radius.shape
+    known = np.isfinite(radius) & ~unknown
+    domain = unknown | known
+    uid = -np.ones(h * w, dtype=np.int64)
+    uflat = np.flatnonzero(unknown)
+    uid[uflat] = np.arange(len(uflat))
+    # Laplacian rows at cells whose whole stencil lies in the domain and touches an unknown
+    near = ndimage.binary_dilation(unknown, structure=ndimage.generate_binary_structure(2, 1))
+    centres = near & domain
+    centres[0, :] = centres[-1, :] = False
+    centres[:, 0] = centres[:, -1] = False
+    cv, cu = np.nonzero(centres)
+    offs = [(0, 0, -4.0), (-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0)]
+    ok = np.ones(len(cv), dtype=bool)
+    for dv, du, _ in offs:
+        ok &= domain[cv + dv, cu + du]
+    cv, cu = cv[ok], cu[ok]
+    rows, cols, vals = [], [], []
+    rhs = np.zeros(len(cv))
+    rvals = np.nan_to_num(radius)
+    for dv, du, c in offs:
+        flat = (cv + dv) * w + (cu + du)
+        is_u = uid[flat] >= 0
+        rows.append(np.nonzero(is_u)[0])
+        cols.append(uid[flat[is_u]])
+        vals.append(np.full(is_u.sum(), c))
+        rhs[~is_u] -= c * rvals.ravel()[flat[~is_u]]
+    L = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(len(cv), len(uflat)))
+    A = (L.T @ L).tocsc() + sp.identity(len(uflat), format="csc") * 1e-9
+    x = spsolve(A, L.T @ rhs)
+    out.ravel()[uflat] = x
+    return out
+
+
+def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditResult:
+    """Stage 5. ``spacing_mm``: the grid step on the surface (MergeConfig.spacing_mm)."""
+    cell_mm2 = spacing_mm * spacing_mm
+    valid = np.isfinite(grid.radius)
+    lab, n = ndimage.label(valid, structure=np.ones((3, 3)))
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    keep_lab = sizes * cell_mm2 >= config.min_island_mm2
+    if n:
+        keep_lab[int(np.argmax(sizes))] = True
+    keep_lab[0] = False
+    kept = keep_lab[lab]
+    islands = int(n - (keep_lab[1:]).sum())
+    r = np.where(kept, grid.radius, np.nan)
+    gap = max(1, int(round(config.gap_mm / spacing_mm)))
+    closed = ndimage.binary_closing(kept, structure=_disk(gap), border_value=0) | kept
+    full = ndimage.binary_fill_holes(closed)
+    new = full & ~kept
+    hole_lab, n_holes = ndimage.label(new & ~ndimage.binary_dilation(~full, _disk(1)) | (new & ~closed))
+    hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
+    r = fair_fill(r, new)
+    new &= np.isfinite(r)
+    out = replace(grid, radius=r, filled=grid.filled | new)
+    # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
+    # triangles cannot; in 3-D a fold shows as a triangle facing the centre, which grid_mesh would drop.
+    verts, faces, cells = grid_mesh(out, max_slope_deg=90.0)
+    tri_new = out.filled.ravel()[cells[faces]].any(axis=1)
+    n3 = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    radial = verts[faces].mean(axis=1) - grid.centre
+    folded = int(((np.sum(n3 * radial, axis=1) <= 0) & tri_new).sum())
+    report = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
+              "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
+              "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
+              "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),
+              "new_triangles": int(tri_new.sum()), "new_triangles_folded": folded}
+    return EditResult(grid=out, report=report)
+
+
+def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Closed loops of boundary edges (each a vertex index array), longest first."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    bnd = e[cnt[inv.ravel()] == 1]
+    nxt: dict[int, list[int]] = {}
+    for a, b in bnd:
+        nxt.setdefault(int(a), []).append(int(b))
+    loops: list[NDArray[np.int64]] = []
+    seen: set[int] = set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        cur = start
+        while True:
+            cands = [c for c in nxt.get(cur, []) if c not in seen]
+            if not cands:
+                break
+            cur = cands[0]
+            seen.add(cur)
+            loop.append(cur)
+        loops.append(np.array(loop, dtype=np.int64))
+    loops.sort(key=len, reverse=True)
+    return loops

@@ -1,0 +1,355 @@
+"""Stage 3: registration of the views into the model frame.
+
+1. Landmarks (RGB pixels) → 3-D through the range image (docs/frames.md pixel mapping).
+2. The paper's Eq. 1–3, E(R, t) = Σ‖M·uᵢ − u′ᵢ‖², minimised by Powell's conjugate directions,
+   starting from the measured turntable angle and the calibrated axis; the closed-form Kabsch
+   optimum is computed as a cross-check and the disagreement reported.
+3. Point-to-plane ICP over the overlaps, all non-reference views solved together in one
+   Gauss–Newton system (every pairwise overlap contributes), with robust outlier rejection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from pipeline.geometry import Intrinsics, apply, homogeneous, invert, project_points
+from pipeline.recon.errors import LandmarkError, RegistrationError
+from pipeline.recon.rangemesh import RangeMesh
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """reference: the view held fixed; min_landmarks: common landmarks needed per view;
+    landmark_reject_mm: landmarks further than this from the best 3-landmark consensus fit are dropped;
+    max_landmark_rms_mm: a landmark fit worse than this means registration did not converge;
+    icp_*: ICP iterations, stride over the grid, initial and minimum rejection distance,
+    max normal disagreement, minimum overlap correspondences per pair, convergence tolerances."""
+
+    reference: str = "front"
+    min_landmarks: int = 3
+    collinear_ratio: float = 0.02
+    max_landmark_rms_mm: float = 6.0
+    landmark_reject_mm: float = 4.0
+    icp: bool = True
+    icp_iterations: int = 30
+    icp_stride: int = 1
+    icp_reject_mm: float = 5.0
+    icp_reject_min_mm: float = 0.6
+    icp_reject_k: float = 3.0
+    icp_max_normal_deg: float = 40.0
+    icp_min_overlap: int = 300
+    icp_tol_deg: float = 1e-4
+    icp_tol_mm: float = 1e-4
+    icp_max_step_mm: float = 10.0
+
+
+@dataclass
+class ViewPoseInit:
+    name: str
+    T_model_from_scanner: F64  # from the turntable angle and the calibrated axis
+
+
+@dataclass
+class Registration:
+    """Per-view poses (4×4, model_from_scanner) and the figures of each step."""
+
+    T_turntable: dict[str, F64]
+    T_landmark: dict[str, F64]
+    T_final: dict[str, F64]
+    landmarks_model: dict[str, dict[str, F64]]  # per view: name -> model-frame point after registration
+    report: dict[str, object] = field(default_factory=dict)
+
+
+def rgb_to_range_px(uv_rgb: F64) -> F64:
+    """RGB pixel centres → range pixel coordinates (docs/frames.md)."""
+    return (np.asarray(uv_rgb, dtype=np.float64) - 0.5) / 2.0
+
+
+def sample_grid(points: F64, uv: F64) -> tuple[F64, NDArray[np.bool_]]:
+    """Bilinear sample of an (H, W, C) grid at range pixel coords (N, 2); valid only if all 4 corners are."""
+    h, w = points.shape[:2]
+    u, v = uv[:, 0], uv[:, 1]
+    inside = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    u0 = np.clip(np.floor(u).astype(int), 0, w - 2)
+    v0 = np.clip(np.floor(v).astype(int), 0, h - 2)
+    fu = np.clip(u - u0, 0, 1)[:, None]
+    fv = np.clip(v - v0, 0, 1)[:, None]
+    p00, p01 = points[v0, u0], points[v0, u0 + 1]
+    p10, p11 = points[v0 + 1, u0], points[v0 + 1, u0 + 1]
+    out = (1 - fv) * ((1 - fu) * p00 + fu * p01) + fv * ((1 - fu) * p10 + fu * p11)
+    ok = inside & np.all(np.isfinite(out), axis=1)
+    return out, ok
+
+
+def landmarks_3d(view: str, points: F64, landmarks_rgb: dict[str, tuple[float, float]]) -> dict[str, F64]:
+    """Scanner-frame 3-D landmarks (mm) of one view; raises LandmarkError naming the view and landmark."""
+    h, w = points.shape[:2]
+    out: dict[str, F64] = {}
+    for name, (u, v) in landmarks_rgb.items():
+        if not (np.isfinite(u) and np.isfinite(v)) or u < 0 or v < 0 or u > 2 * w - 1 or v > 2 * h - 1:
+            raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) is outside the "
+                                f"{2 * w}×{2 * h} image; re-place it in `station session`")
+        uv = rgb_to_range_px(np.array([[u, v]]))
+        p, ok = sample_grid(points, uv)
+        if not ok[0]:
+            # fall back to the nearest valid sample within 1.5 range pixels (landmarks sit on edges of holes)
+            ui, vi = np.meshgrid(np.arange(w), np.arange(h))
+            d2 = (ui - uv[0, 0]) ** 2 + (vi - uv[0, 1]) ** 2
+            d2 = np.where(np.isfinite(points[..., 2]) & (d2 <= 1.5**2), d2, np.inf)
+            if not np.isfinite(d2.min()):
+                raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) has no range "
+                                    "data under it; move it onto the measured surface")
+            vv, uu = np.unravel_index(np.argmin(d2), d2.shape)
+            p = points[vv, uu][None]
+        out[name] = p[0]
+    return out
+
+
+def rotvec_T(x: F64, centre: F64) -> F64:
+    """Rigid transform from 6 parameters: rotation vector (rad) about ``centre`` and translation (mm)."""
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    return homogeneous(R, centre - R @ centre + x[3:6])
+
+
+def kabsch(src: F64, dst: F64) -> F64:
+    """Closed-form least-squares rigid transform (4×4) taking src (N, 3) onto dst (N, 3)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return homogeneous(R, cd - R @ cs)
+
+
+def rotation_angle_deg(R: F64) -> float:
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def powell_landmarks(src: F64, dst: F64) -> tuple[F64, dict[str, float]]:
+    """Minimise Eq. 1, E = Σ‖M·uᵢ − u′ᵢ‖², over M (Eq. 2–3) with Powell's conjugate directions."""
+    centre = src.mean(0)
+
+    def energy(x: F64) -> float:
+        return float(np.sum((apply(rotvec_T(x, centre), src) - dst) ** 2))
+
+    res = minimize(energy, np.zeros(6), method="Powell", options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
+    # Powell's line searches stop at the tolerance; a second start from its answer polishes it
+    res2 = minimize(energy, res.x, method="Powell", options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
+    T = rotvec_T(res2.x, centre)
+    return T, {"energy_mm2": float(res2.fun), "evaluations": int(res.nfev + res2.nfev),
+               "converged": bool(res.success and res2.success)}
+
+
+def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDArray[np.bool_]:
+    """Landmarks consistent (within tol_mm) with the best rigid fit of any three of them (all triplets)."""
+    n = len(src)
+    best = np.ones(n, dtype=bool)
+    if n <= min_count:
+        return best
+    best_score = (-1, 0.0)
+    for i, j, k in combinations(range(n), 3):
+        sel = [i, j, k]
+        e = np.linalg.norm(apply(kabsch(src[sel], dst[sel]), src) - dst, axis=1)
+        inl = e < tol_mm
+        score = (int(inl.sum()), -float(np.sum(np.minimum(e, tol_mm) ** 2)))
+        if score > best_score:
+            best_score, best = score, inl
+    return best if best.sum() >= min_count else np.ones(n, dtype=bool)
+
+
+def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
+    s = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+    if s[0] <= 1e-9 or s[1] / s[0] < ratio:
+        raise LandmarkError(f"view {view}: landmarks {', '.join(names)} are (nearly) collinear, so the rotation "
+                            "about their line is undetermined; add a landmark off that line")
+
+
+def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
+                       T_init: dict[str, F64], config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
+    """Landmark registration of every view onto the reference view, in the model frame."""
+    ref = config.reference
+    if ref not in meshes:
+        raise RegistrationError(f"reference view {ref} is missing from the session")
+    lm3 = {v: landmarks_3d(v, meshes[v].points, landmarks_rgb.get(v, {})) for v in meshes}
+    ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
+    T_out: dict[str, F64] = {ref: T_init[ref]}
+    rep: dict[str, object] = {}
+    for v in meshes:
+        if v == ref:
+            continue
+        common = sorted(set(lm3[v]) & set(ref_model))
+        if len(common) < config.min_landmarks:
+            raise LandmarkError(f"view {v}: only {len(common)} landmark(s) in common with view {ref} "
+                                f"({', '.join(common) or 'none'}); at least {config.min_landmarks} are needed")
+        src = apply(T_init[v], np.array([lm3[v][k] for k in common]))
+        dst = np.array([ref_model[k] for k in common])
+        _check_spread(v, common, dst, config.collinear_ratio)
+        # a landmark on a steep slope seen obliquely lands far off: keep the largest consensus set
+        bad = ~consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks)
+        dropped = [k for k, b in zip(common, bad, strict=True) if b]
+        common = [k for k, b in zip(common, bad, strict=True) if not b]
+        src, dst = src[~bad], dst[~bad]
+        M, info = powell_landmarks(src, dst)
+        K = kabsch(src, dst)
+        rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
+        if not info["converged"] or rms > config.max_landmark_rms_mm:
+            raise RegistrationError(f"view {v}: landmark registration did not converge (RMS {rms:.2f} mm over "
+                                    f"{len(common)} landmarks); check the landmark placement in views {v} and {ref}")
+        c = dst.mean(0)
+        rep[v] = {
+            "landmarks": common, "dropped": dropped, "rms_mm": rms,
+            "per_landmark_mm": {k: float(e) for k, e in zip(common, np.linalg.norm(apply(M, src) - dst, axis=1),
+                                                             strict=True)},
+            "powell": info,
+            "kabsch_disagreement_deg": rotation_angle_deg(M[:3, :3] @ K[:3, :3].T),
+            "kabsch_disagreement_mm": float(np.linalg.norm(apply(M, c[None]) - apply(K, c[None]))),
+            "correction_deg": rotation_angle_deg(M[:3, :3]),
+        }
+        T_out[v] = M @ T_init[v]
+    return T_out, rep
+
+
+def _skew_cross_rows(p: F64, n: F64) -> F64:
+    return np.cross(p, n)
+
+
+def _pair_correspondences(ma: RangeMesh, mb: RangeMesh, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
+                          reject_mm: float, max_normal_deg: float) -> tuple[F64, F64, F64, F64]:
+    """Projective association: A's samples → B's range image. Returns model-frame p_a, q_b, n_b, weight."""
+    pa = ma.points[::stride, ::stride].reshape(-1, 3)
+    na = ma.normals[::stride, ::stride].reshape(-1, 3)
+    ca = ma.confidence[::stride, ::stride].ravel()
+    ok = np.isfinite(pa[:, 2]) & (ca > 0)
+    pa, na, ca = pa[ok], na[ok], ca[ok]
+    pm = apply(Ta, pa)
+    nm = na @ Ta[:3, :3].T
+    T_b_from_model = invert(Tb)
+    pb_s = apply(T_b_from_model, pm)
+    uv = project_points(pb_s, K)
+    ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+    h, w = mb.points.shape[:2]
+    inside = (ui >= 0) & (vi >= 0) & (ui < w) & (vi < h)
+    ui, vi = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
+    qb = mb.points[vi, ui]
+    nb = mb.normals[vi, ui]
+    cb = mb.confidence[vi, ui]
+    ok = inside & np.isfinite(qb[:, 2]) & np.all(np.isfinite(nb), axis=1) & (cb > 0)
+    qm = apply(Tb, qb[ok])
+    nbm = nb[ok] @ Tb[:3, :3].T
+    pm, nm, w_ = pm[ok], nm[ok], (ca[ok] * cb[ok])
+    dist = np.abs(np.sum((pm - qm) * nbm, axis=1))
+    cosn = np.sum(nm * nbm, axis=1)
+    keep = (np.linalg.norm(pm - qm, axis=1) < reject_mm) & (cosn > np.cos(np.radians(max_normal_deg)))
+    del dist
+    return pm[keep], qm[keep], nbm[keep], w_[keep]
+
+
+def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
+              config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
+    """Point-to-plane ICP of all views at once: the reference is fixed, the others move together."""
+    names = list(meshes)
+    free = [v for v in names if v != config.reference]
+    col = {v: 6 * i for i, v in enumerate(free)}
+    T = {v: T0[v].copy() for v in names}
+    pairs = [(a, b) for a in names for b in names if a != b]
+    reject = config.icp_reject_mm
+    history: list[dict[str, float]] = []
+    counts: dict[str, int] = {}
+    for it in range(config.icp_iterations):
+        rows: list[F64] = []
+        rhs: list[F64] = []
+        wts: list[F64] = []
+        resid_all: list[F64] = []
+        for a, b in pairs:
+            if a not in col and b not in col:
+                continue
+            pm, qm, n, w = _pair_correspondences(meshes[a], meshes[b], T[a], T[b], K, config.icp_stride,
+                                                 reject, config.icp_max_normal_deg)
+            counts[f"{a}->{b}"] = len(pm)
+            if len(pm) == 0:
+                continue
+            r = np.sum((pm - qm) * n, axis=1)
+            J = np.zeros((len(pm), 6 * len(free)))
+            if a in col:
+                J[:, col[a]:col[a] + 3] = _skew_cross_rows(pm, n)
+                J[:, col[a] + 3:col[a] + 6] = n
+            if b in col:
+                J[:, col[b]:col[b] + 3] = -_skew_cross_rows(qm, n)
+                J[:, col[b] + 3:col[b] + 6] = -n
+            rows.append(J)
+            rhs.append(-r)
+            wts.append(w)
+            resid_all.append(r)
+        for v in free:
+            n_v = sum(c for k, c in counts.items() if v in k.split("->"))
+            if n_v < config.icp_min_overlap:
+                raise RegistrationError(f"view {v}: only {n_v} overlapping samples with the other views after "
+                                        f"landmark registration; the views do not overlap (need "
+                                        f"{config.icp_min_overlap}). Retake view {v} or check its landmarks")
+        J = np.concatenate(rows)
+        b_ = np.concatenate(rhs)
+        r_all = np.concatenate(resid_all)
+        # robust scale (MAD) → Huber-like weights; the rejection distance shrinks with the residuals
+        sigma = 1.4826 * float(np.median(np.abs(r_all)))
+        huber = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r_all), 1e-12))
+        wt = np.concatenate(wts) * huber
+        A = J.T @ (J * wt[:, None])
+        g = J.T @ (b_ * wt)
+        x = np.linalg.solve(A + 1e-9 * np.eye(len(g)), g)
+        max_rot, max_tr = 0.0, 0.0
+        for v in free:
+            xv = x[col[v]:col[v] + 6]
+            D = homogeneous(Rotation.from_rotvec(xv[:3]).as_matrix(), xv[3:])
+            T[v] = D @ T[v]
+            max_rot = max(max_rot, float(np.degrees(np.linalg.norm(xv[:3]))))
+            max_tr = max(max_tr, float(np.linalg.norm(xv[3:])))
+        if max_tr > config.icp_max_step_mm:
+            raise RegistrationError(f"ICP did not converge: step of {max_tr:.1f} mm at iteration {it + 1}; "
+                                    "check the landmarks of the side views")
+        history.append({"iteration": it + 1, "rms_mm": float(np.sqrt(np.mean(r_all**2))), "sigma_mm": sigma,
+                        "step_deg": max_rot, "step_mm": max_tr})
+        reject = max(config.icp_reject_min_mm, min(reject, config.icp_reject_k * 3.0 * sigma))
+        if max_rot < config.icp_tol_deg and max_tr < config.icp_tol_mm:
+            break
+    else:
+        if history and (history[-1]["step_deg"] > 100 * config.icp_tol_deg):
+            raise RegistrationError(f"ICP did not converge in {config.icp_iterations} iterations "
+                                    f"(last step {history[-1]['step_deg']:.4f}°)")
+    per_pair = {}
+    for a, b in pairs:
+        pm, qm, n, _ = _pair_correspondences(meshes[a], meshes[b], T[a], T[b], K, config.icp_stride, reject,
+                                             config.icp_max_normal_deg)
+        if len(pm):
+            r = np.sum((pm - qm) * n, axis=1)
+            per_pair[f"{a}->{b}"] = {"correspondences": len(pm), "rms_mm": float(np.sqrt(np.mean(r**2))),
+                                     "p95_mm": float(np.percentile(np.abs(r), 95))}
+    return T, {"iterations": len(history), "history": history, "pairs": per_pair}
+
+
+def register(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
+             T_turntable: dict[str, F64], K: Intrinsics, config: RegistrationConfig) -> Registration:
+    """Stage 3: landmark (Powell, Eq. 1–3) then joint point-to-plane ICP. Poses are model_from_scanner."""
+    T_lm, rep_lm = register_landmarks(meshes, landmarks_rgb, T_turntable, config)
+    if config.icp:
+        T_fin, rep_icp = icp_joint(meshes, T_lm, K, config)
+    else:
+        T_fin, rep_icp = T_lm, {}
+    lm_model = {v: {k: apply(T_fin[v], p[None])[0]
+                    for k, p in landmarks_3d(v, meshes[v].points, landmarks_rgb.get(v, {})).items()}
+                for v in meshes}
+    per_view = {}
+    for v in meshes:
+        rel = T_fin[v] @ invert(T_turntable[v])
+        per_view[v] = {"change_from_turntable_deg": rotation_angle_deg(rel[:3, :3]),
+                       "change_from_turntable_mm": float(np.linalg.norm(rel[:3, 3]))}
+    return Registration(T_turntable=T_turntable, T_landmark=T_lm, T_final=T_fin, landmarks_model=lm_model,
+                        report={"landmark": rep_lm, "icp": rep_icp, "views": per_view})
