@@ -153,7 +153,7 @@ class GpuMesh:
     _texture: moderngl.Texture | None = None
 
 
-def vertex_normals(vertices: F64, faces: NDArray[np.integer]) -> F32:
+def vertex_normals(vertices: NDArray[np.floating], faces: NDArray[np.integer]) -> F32:
     """Area-weighted unit vertex normals (N, 3) of a triangle mesh (outward for CCW faces)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -202,7 +202,7 @@ class Renderer:
     # -- context -----------------------------------------------------------------------------
     def _context(self) -> moderngl.Context:
         if self._ctx is None:
-            ctx = moderngl.create_standalone_context(backend="egl")
+            ctx = moderngl.create_standalone_context(backend="egl")  # type: ignore[arg-type]  # stub is wrong
             # Release it from the creating thread so any thread can make it current per call.
             ctx.__exit__(None, None, None)
             with ctx:
