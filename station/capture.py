@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,11 +30,13 @@ from drivers.errors import (
     ProtocolError,
     TurntableAlarm,
 )
+from drivers.scanner import Scanner, ScanResult
+from drivers.turntable import Turntable, TurntableStalled
 from pipeline.session_format import MANIFEST, Calibration, SessionWriter, ViewCapture, read_session
 from station import __version__
 from station.config import StationConfig, ViewPlan
 from station.errors import StationError
-from station.preview import write_preview
+from station.preview import encode_preview
 from station.progress import OperatorUI
 from station.quality import QualityReport, evaluate_view
 
@@ -47,54 +49,20 @@ TRANSIENT_RETRIES = 2
 log = logging.getLogger("station.capture")
 
 
-# ----------------------------------------------------------------------------- device protocols
-
-class RangeFrameLike(Protocol):
-    counts: NDArray[np.uint16]
-    scale_mm: float
-    offset_mm: float
-    sequence: int
-    settings: Mapping[str, float]
-
-    def mm(self) -> NDArray[np.float32]: ...
-
-
-class RgbFrameLike(Protocol):
-    pixels: NDArray[np.uint8]
-
-
-class ScanLike(Protocol):
-    range: RangeFrameLike
-    rgb: RgbFrameLike
-
-
-class ScannerLike(Protocol):
-    def identify(self) -> Any: ...
-    def configure(self, **settings: float) -> Any: ...
-    def scan(self) -> Any: ...
-    def close(self) -> None: ...
-
-
-class TurntableLike(Protocol):
-    def zero(self) -> Any: ...
-    def home(self) -> Any: ...
-    def move_to(self, deg: float) -> Any: ...
-    def position(self) -> float: ...
-    def reconnect(self) -> Any: ...
-    def close(self) -> None: ...
-
-
-# Simulator hooks: frame sequence number → operator-clicked landmarks / ground truth (JSON-able).
-LandmarkOracle = Callable[[int], Mapping[str, tuple[float, float]] | None]
-TruthOracle = Callable[[int], Mapping[str, Any] | None]
+# Simulator hooks: the RGB pixels of a received frame → the simulated operator's clicks / ground truth.
+LandmarkOracle = Callable[[NDArray[np.uint8]], Mapping[str, tuple[float, float]] | None]
+TruthOracle = Callable[[NDArray[np.uint8]], Mapping[str, Any] | None]
 
 
 @dataclass
 class DeviceOpeners:
-    """How to open (and re-open after an unplug) each device, plus optional simulator hooks."""
+    """How to open (and re-open after an unplug) each device, plus optional simulator hooks.
 
-    scanner: Callable[[], Any]
-    turntable: Callable[[], Any]
+    ``scanner`` returns a drivers.scanner.Scanner, ``turntable`` a drivers.turntable.Turntable.
+    """
+
+    scanner: Callable[[], Scanner]
+    turntable: Callable[[], Turntable]
     landmarks: LandmarkOracle | None = None
     truth: TruthOracle | None = None
 
@@ -179,14 +147,24 @@ class CaptureSession:
         self.calibration = calibration
         self.resume = resume
         self._sleep = sleep
-        self.scanner: Any = None
-        self.turntable: Any = None
+        self.scanner: Scanner | None = None
+        self.turntable: Turntable | None = None
         self.writer: SessionWriter | None = None
         self.idn = ""
         self.banner = ""
         self.result = CaptureResult(self.root, resumed=resume)
         self._log_handler: logging.Handler | None = None
         self._plan: list[ViewPlan] = list(cfg.views)
+
+    @property
+    def _sc(self) -> Scanner:
+        assert self.scanner is not None, "scanner used before preflight opened it"
+        return self.scanner
+
+    @property
+    def _tt(self) -> Turntable:
+        assert self.turntable is not None, "turntable used before preflight opened it"
+        return self.turntable
 
     # -- public
     def run(self) -> CaptureResult:
@@ -250,11 +228,11 @@ class CaptureSession:
         ui.say("Preflight: connecting to the scanner and the turntable.")
         with ui.step("Opening the scanner"):
             self.scanner = self._recover("scanner", "open", self.openers.scanner, reopen=False)
-        idn = self._recover("scanner", "identify", lambda: self.scanner.identify())
-        self.idn = str(idn)
+        ident = self._recover("scanner", "identify", lambda: self._sc.identify())
+        self.idn = f"{ident.manufacturer},{ident.model},{ident.serial},{ident.firmware}"
         with ui.step("Opening the turntable"):
             self.turntable = self._recover("turntable", "open", self.openers.turntable, reopen=False)
-        self.banner = str(getattr(self.turntable, "banner", "") or "")
+        self.banner = f"Grbl {self._tt.version} on {self._tt.port}"
         ui.say(f"  scanner:   {self.idn}")
         ui.say(f"  turntable: {self.banner or 'GRBL turntable'}")
         log.info("scanner %s; turntable %s", self.idn, self.banner)
@@ -262,15 +240,15 @@ class CaptureSession:
             self._check_same_devices()
         with ui.step("Homing the turntable" if self.cfg.home_on_start else "Zeroing the turntable"):
             if self.cfg.home_on_start:
-                self._recover("turntable", "home", lambda: self.turntable.home())
+                self._recover("turntable", "home", lambda: self._tt.home())
             elif not self.resume:
                 # A fresh session defines 0° where the table stands; a resumed one keeps the old zero
                 # (GRBL keeps its position across our reconnect), so angles stay comparable.
-                self._recover("turntable", "zero", lambda: self.turntable.zero())
+                self._recover("turntable", "zero", lambda: self._tt.zero())
         s = self.cfg.scan_settings
         ui.say(f"  laser {s['laser_power_pct']:.0f} %, focus {s['focus_mm']:.0f} mm, field of view "
                f"{s['fov_deg']:.0f}°, exposure {s['exposure_ms']:g} ms, gain {s['gain_db']:g} dB")
-        self._recover("scanner", "configure", lambda: self.scanner.configure(**s))
+        self._recover("scanner", "configure", lambda: self._sc.configure(**s))
 
     def _check_same_devices(self) -> None:
         """A resumed session must use the scanner it started with (its calibration belongs to it)."""
@@ -282,6 +260,7 @@ class CaptureSession:
     def _open_writer(self) -> None:
         if self.resume:
             self.writer = SessionWriter.open(self.root)
+            self._restore_previews()
             return
         assert self.calibration is not None
         self.writer = SessionWriter.create(
@@ -292,6 +271,19 @@ class CaptureSession:
         log.info("session %s created, calibration %s", self.writer.manifest["session_id"], self.calibration.id)
         self.ui.say(f"Session {self.writer.manifest['session_id']} in {self.root} "
                     f"(calibration {self.calibration.id})")
+
+    def _restore_previews(self) -> None:
+        """Re-make previews a stop right after a view's write left out (the view itself is complete)."""
+        assert self.writer is not None
+        session = self.writer.session()
+        have = set(session.attachments("preview"))
+        for v in session.views:
+            rel = f"{PREVIEW_DIR}/{v.id}.png"
+            if rel not in have:
+                png = encode_preview(session.load_range_mm(v), session.load_rgb(v), f"{v.id} {v.status}",
+                                     v.landmarks)
+                self.writer.add_attachment(rel, png, kind="preview")
+                log.info("preview of %s restored on resume", v.id)
 
     def _capture_view(self, view: ViewPlan, index: int, total: int) -> None:
         ui = self.ui
@@ -311,7 +303,7 @@ class CaptureSession:
             rng = np.asarray(scan.range.mm(), dtype=np.float32)
             rgb = np.asarray(scan.rgb.pixels, dtype=np.uint8)
             assert self.calibration is not None
-            focus = float(scan.range.settings.get("focus_mm", self.cfg.scan_settings["focus_mm"]))
+            focus = float(scan.range.settings.focus_mm)
             rep = evaluate_view(rng, rgb, self.calibration.range_intrinsics, focus, self.cfg.gates,
                                 None if rescan is None else np.asarray(rescan.range.mm(), dtype=np.float32))
             if rep.passed:
@@ -342,7 +334,7 @@ class CaptureSession:
             retake_words = "retaking it" if status == "rejected" else "retaking as asked"
             ui.say(f"  {view.name}: {reason} — {retake_words}.")
 
-    def _store(self, view: ViewPlan, scan: Any, rep: QualityReport, measured: float, status: str,
+    def _store(self, view: ViewPlan, scan: ScanResult, rep: QualityReport, measured: float, status: str,
                reason: str) -> str:
         """Write one attempt (atomically, at once), then its preview, landmarks and truth."""
         assert self.writer is not None
@@ -351,26 +343,26 @@ class CaptureSession:
             name=view.name, planned_angle_deg=view.angle_deg, measured_angle_deg=measured,
             range_counts=np.asarray(rng.counts, dtype=np.uint16), range_scale_mm=float(rng.scale_mm),
             range_offset_mm=float(rng.offset_mm), rgb=np.asarray(scan.rgb.pixels, dtype=np.uint8),
-            scan_settings={k: float(v) for k, v in rng.settings.items()}, quality=rep.to_dict(),
+            scan_settings=rng.settings.as_dict(), quality=rep.to_dict(),
             status=status, reason=reason, frame_sequence=int(rng.sequence))
         view_id = self.writer.add_view(cap)
         log.info("%s written: %s %s", view_id, status, reason)
         if status != "accepted":
             self.result.rejected.append(view_id)
-        seq = int(rng.sequence)
+        rgb = np.asarray(scan.rgb.pixels)
         if status == "accepted" and self.openers.landmarks is not None:
-            pts = self.openers.landmarks(seq)
+            pts = self.openers.landmarks(rgb)
             if pts:
                 self.writer.set_landmarks(view_id, pts, source="simulated")
         if self.openers.truth is not None:
-            truth = self.openers.truth(seq)
+            truth = self.openers.truth(rgb)
             if truth is not None:
                 self.writer.add_attachment(f"truth/{view_id}.json",
                                            json.dumps(truth, indent=1).encode("utf-8"), kind="simulator-truth")
         preview_rel = f"{PREVIEW_DIR}/{view_id}.png"
         lms = self.writer.session().view(view_id).landmarks
-        write_preview(self.root / preview_rel, rng.mm(), np.asarray(scan.rgb.pixels),
-                      title=f"{view_id} {status}", landmarks=lms)
+        self.writer.add_attachment(preview_rel, encode_preview(rng.mm(), rgb, f"{view_id} {status}", lms),
+                                   kind="preview")
         self.ui.say(summary_line(view_id, status, measured, rep, preview_rel))
         return view_id
 
@@ -412,10 +404,10 @@ class CaptureSession:
     def _move(self, angle: float, settle: bool = True) -> float:
         """Turn to ``angle`` (deg), wait to settle, and return the verified measured angle."""
         def go() -> float:
-            self.turntable.move_to(angle)
-            pos = float(self.turntable.position())
+            # move_to verifies the arrival (Idle at the target, confirmed) and returns the angle read.
+            pos = float(self._tt.move_to(angle))
             if abs(pos - angle) > self.cfg.turntable_tolerance_deg:
-                raise DeviceTimeout(f"the turntable stopped at {pos:.3f}° instead of {angle:.3f}°")
+                raise TurntableStalled(f"the turntable stopped at {pos:.3f}° instead of {angle:.3f}°")
             return pos
 
         with self.ui.step(f"Turning the table to {angle:+.0f}°"):
@@ -425,9 +417,9 @@ class CaptureSession:
         log.info("table at %.3f° (planned %.3f°)", pos, angle)
         return pos
 
-    def _scan(self, what: str) -> Any:
+    def _scan(self, what: str) -> ScanResult:
         with self.ui.step(what):
-            return self._recover("scanner", "scan", lambda: self.scanner.scan())
+            return self._recover("scanner", "scan", lambda: self._sc.scan())
 
     def _recover(self, device: str, what: str, fn: Callable[[], Any], reopen: bool = True) -> Any:
         """Run a device call; recover from transient faults, reconnect after a lost link.
@@ -460,7 +452,7 @@ class CaptureSession:
                     log.warning("reconnect %d failed: %s", reconnects, again)
                 except DeviceError as again:
                     log.warning("reconnect %d failed: %s", reconnects, again)
-            except (DeviceTimeout, ProtocolError, DeviceReportedError) as exc:
+            except (DeviceTimeout, ProtocolError, DeviceReportedError, TurntableStalled) as exc:
                 if attempts >= TRANSIENT_RETRIES:
                     raise StationError(f"the {device} failed during {what} {attempts + 1} times: {exc}. "
                                        f"{self._resume_hint()}") from exc
@@ -478,7 +470,7 @@ class CaptureSession:
             self.scanner = self.openers.scanner()
             self.scanner.configure(**self.cfg.scan_settings)
         else:
-            self.turntable.reconnect()
+            self._tt.reconnect()
 
 
 def _idn_identity(idn: str) -> tuple[str, ...]:

@@ -20,6 +20,7 @@ from station.errors import StationError
 COMMANDS: tuple[str, ...] = (
     "station.cmd_doctor",
     "station.cmd_session",
+    "station.cmd_capture",
 )
 
 EXIT_USER_ERROR = 2

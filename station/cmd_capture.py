@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 from pipeline.errors import SessionFormatError
 from pipeline.session_format import Calibration
@@ -41,7 +42,7 @@ def real_openers(cfg: StationConfig) -> DeviceOpeners:
 
 
 def run_capture(cfg: StationConfig, out_dir: Path, *, simulate: bool = False, resume: bool = False,
-                interactive: bool = False, sim_options: dict[str, object] | None = None,
+                interactive: bool = False, sim_options: dict[str, Any] | None = None,
                 ui: OperatorUI | None = None) -> CaptureResult:
     """Run one capture session (new in ``out_dir``, or resumed) and return what it did.
 
@@ -75,7 +76,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.subject:
         cfg = dataclasses.replace(cfg, subject_id=args.subject)
     out = Path(args.resume or args.out)
-    sim_options: dict[str, object] = {"seed": args.seed}
+    sim_options: dict[str, Any] = {"seed": args.seed}
     if args.time_scale:
         sim_options["time_scale"] = args.time_scale
     if args.motion_mm is not None:
@@ -88,7 +89,7 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0 if result.complete else EXIT_INCOMPLETE
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("capture", help="run a guided capture session (three views by default)",
                        description="Guided capture: preflight, one scan per planned view with quality gates "
                                    "and retakes; every accepted view is saved at once. Exit code 3 means the "

@@ -48,13 +48,19 @@ def preview_image(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title:
     return img
 
 
-def write_preview(path: Path, range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title: str = "",
-                  landmarks: Mapping[str, tuple[float, float]] | None = None) -> Path:
-    """Write the preview PNG atomically and return its path."""
+def encode_preview(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title: str = "",
+                   landmarks: Mapping[str, tuple[float, float]] | None = None) -> bytes:
+    """The preview as PNG bytes (stored in the session as an attachment of kind "preview")."""
     img = preview_image(range_mm, rgb, title, landmarks)
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[:, :, ::-1]))
     if not ok:
-        raise OSError(f"could not encode the preview image {path.name}")
+        raise OSError("could not encode the preview image")
+    return bytes(buf.tobytes())
+
+
+def write_preview(path: Path, range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title: str = "",
+                  landmarks: Mapping[str, tuple[float, float]] | None = None) -> Path:
+    """Write the preview PNG atomically to a file outside a session and return its path."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(path, bytes(buf.tobytes()))
+    write_atomic(path, encode_preview(range_mm, rgb, title, landmarks))
     return path

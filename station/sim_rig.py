@@ -1,0 +1,193 @@
+"""The simulated station: a virtual subject on a turntable, the GRBL emulator and the scanner emulator.
+
+``start_rig()`` builds a :class:`simulator.world.SimWorld`, runs the GRBL 1.1h emulator on a
+pseudo-terminal (its position drives ``world.set_table_angle``), and serves the scanner
+emulator through the pyusb backend (default) or a TCP socket. The station then opens them
+with the ordinary drivers, exactly as it opens real hardware: this module only starts
+emulators and tells the drivers where they are.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.session_format import Calibration, utc_now
+from simulator.grbl_emulator import Faults as GrblFaults
+from simulator.grbl_emulator import GrblEmulator
+from simulator.scanner_device import VIVID_SCAN_TIME_S, ScannerDevice
+from simulator.scanner_device import Faults as ScannerFaults
+from simulator.tcp_server import ScannerTcpServer, serve_tcp
+from simulator.usb_backend import EmulatedUsbBackend
+from station.capture import DeviceOpeners
+from station.config import StationConfig
+
+if TYPE_CHECKING:
+    from simulator.world import SimWorld
+
+TRUTH_KEEP = 64
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist()) if x.size <= 64 else None
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, int | float | str | bool) or x is None:
+        return x
+    return None
+
+
+class _RecordingSource:
+    """FrameSource wrapper that remembers each frame's ground truth, keyed by its RGB bytes.
+
+    The RGB image crosses the wire unchanged, so the station can look the truth of a frame
+    up from the frame it received (no side channel through the device protocol).
+    """
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+        self._lock = threading.Lock()
+        self._truth: OrderedDict[str, Any] = OrderedDict()
+
+    @staticmethod
+    def key(rgb: NDArray[np.uint8]) -> str:
+        return hashlib.sha1(np.ascontiguousarray(rgb, dtype=np.uint8).tobytes()).hexdigest()
+
+    def capture(self, settings: Mapping[str, float]) -> Any:
+        cap = self.world.capture(settings)
+        with self._lock:
+            self._truth[self.key(cap.rgb)] = cap.truth
+            while len(self._truth) > TRUTH_KEEP:
+                self._truth.popitem(last=False)
+        return cap
+
+    def truth_for(self, rgb: NDArray[np.uint8]) -> Any:
+        with self._lock:
+            return self._truth.get(self.key(rgb))
+
+
+@dataclass
+class SimRig:
+    """Running simulated devices. ``scanner_uri``/``scanner_backend`` and ``turntable_port`` open them."""
+
+    world: SimWorld
+    grbl: GrblEmulator
+    device: ScannerDevice
+    source: _RecordingSource
+    scanner_uri: str
+    scanner_backend: EmulatedUsbBackend | None
+    tcp: ScannerTcpServer | None
+    time_scale: float
+    _stopped: bool = field(default=False, repr=False)
+
+    # -- driver access
+    def open_scanner(self, timeout_s: float = 10.0) -> Any:
+        from drivers.scanner import Scanner
+
+        return Scanner.open(self.scanner_uri, backend=self.scanner_backend, timeout_s=timeout_s)
+
+    def open_turntable(self) -> Any:
+        from drivers.turntable import Turntable
+
+        return Turntable.open(self.grbl.port)
+
+    def openers(self, cfg: StationConfig) -> DeviceOpeners:
+        """Openers for a capture session, with the simulator's landmark and truth hooks."""
+        return DeviceOpeners(scanner=lambda: self.open_scanner(cfg.scanner_timeout_s),
+                             turntable=self.open_turntable,
+                             landmarks=self.clicked_landmarks, truth=self.frame_truth)
+
+    # -- simulator hooks (ground truth of a received frame)
+    def clicked_landmarks(self, rgb: NDArray[np.uint8]) -> dict[str, tuple[float, float]] | None:
+        """The simulated operator's clicks (RGB px) on the frame with these pixels, if known."""
+        truth = self.source.truth_for(rgb)
+        if truth is None:
+            return None
+        clicked = truth.clicked_landmarks_px
+        return {k: (float(v[0]), float(v[1])) for k, v in clicked.items()}
+
+    def frame_truth(self, rgb: NDArray[np.uint8]) -> dict[str, Any] | None:
+        """Compact JSON-able ground truth of a received frame (landmarks, pose, table angle)."""
+        truth = self.source.truth_for(rgb)
+        if truth is None:
+            return None
+        return {"table_angle_deg": float(truth.table_angle_deg),
+                "landmarks_px": {k: [float(v[0]), float(v[1])] for k, v in truth.landmarks_px.items()},
+                "clicked_landmarks_px": {k: [float(v[0]), float(v[1])]
+                                         for k, v in truth.clicked_landmarks_px.items()},
+                "T_scanner_from_head": np.asarray(truth.T_scanner_from_head).tolist()}
+
+    def calibration(self) -> Calibration:
+        """The simulator's exact scanner projection and turntable axis (source "simulator")."""
+        K = self.world.intrinsics
+        p, d = self.world.axis_point_mm, self.world.axis_direction
+        return Calibration(range_intrinsics=K, axis_point_mm=(float(p[0]), float(p[1]), float(p[2])),
+                           axis_direction=(float(d[0]), float(d[1]), float(d[2])),
+                           id=f"sim-{self.world.seed}", source="simulator", created=utc_now(), residuals={})
+
+    # -- lifetime
+    def stop(self) -> None:
+        if self._stopped:
+            return
+        self._stopped = True
+        if self.tcp is not None:
+            self.tcp.shutdown()
+        self.grbl.stop()
+
+    def __enter__(self) -> SimRig:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        self.stop()
+
+
+def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0, motion_mm: float = 0.0,
+              target: str | None = None, scanner_faults: ScannerFaults | None = None,
+              grbl_faults: GrblFaults | None = None, world: SimWorld | None = None,
+              serial: str = "VV000001") -> SimRig:
+    """Start the simulated scanner and turntable.
+
+    seed: virtual subject; transport: "usb" (pyusb backend, in process) or "tcp" (socket);
+    time_scale: device clocks run this many times faster than real (the turntable's motion
+    and the scanner's 0.6 s sweep); motion_mm: seeded subject motion between scans;
+    target: "sphere" or "checkerboard" puts a calibration target on the table instead of
+    a subject; faults: armed fault injections of the device layer, for tests.
+    """
+    if transport not in ("usb", "tcp"):
+        raise ValueError(f"transport must be 'usb' or 'tcp', got {transport!r}")
+    if world is None:
+        from simulator.world import SimWorld
+
+        world = SimWorld(seed=seed, target=target, motion_mm=motion_mm)
+    w = world
+    source = _RecordingSource(w)
+    device = ScannerDevice(source, serial=serial, scan_time_s=VIVID_SCAN_TIME_S / time_scale,
+                           faults=scanner_faults)
+    grbl = GrblEmulator(time_scale=time_scale, on_position=w.set_table_angle, faults=grbl_faults, seed=seed)
+    grbl.start()
+    backend: EmulatedUsbBackend | None = None
+    tcp: ScannerTcpServer | None = None
+    try:
+        if transport == "usb":
+            backend = EmulatedUsbBackend(device)
+            uri = f"usb://1209:FACE/{serial}"
+        else:
+            tcp = serve_tcp(device)
+            uri = tcp.uri
+    except BaseException:
+        grbl.stop()
+        raise
+    return SimRig(w, grbl, device, source, uri, backend, tcp, time_scale)
