@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy import ndimage
+from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
 from pipeline.recon.merge import SphereGrid, grid_mesh
@@ -104,7 +105,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     closed = ndimage.binary_closing(kept, structure=_disk(gap), border_value=0) | kept
     full = ndimage.binary_fill_holes(closed)
     new = full & ~kept
-    hole_lab, n_holes = ndimage.label(new & ~ndimage.binary_dilation(~full, _disk(1)) | (new & ~closed))
+    hole_lab, n_holes = ndimage.label(new)
     hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
     r = fair_fill(r, new)
     new &= np.isfinite(r)
@@ -124,30 +125,22 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     return EditResult(grid=out, report=report)
 
 
-def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
-    """Closed loops of boundary edges (each a vertex index array), longest first."""
+def boundary_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Edges (K, 2) used by exactly one triangle."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     key = np.sort(e, axis=1)
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    bnd = e[cnt[inv.ravel()] == 1]
-    nxt: dict[int, list[int]] = {}
-    for a, b in bnd:
-        nxt.setdefault(int(a), []).append(int(b))
-    loops: list[NDArray[np.int64]] = []
-    seen: set[int] = set()
-    for start in list(nxt):
-        if start in seen:
-            continue
-        loop = [start]
-        seen.add(start)
-        cur = start
-        while True:
-            cands = [c for c in nxt.get(cur, []) if c not in seen]
-            if not cands:
-                break
-            cur = cands[0]
-            seen.add(cur)
-            loop.append(cur)
-        loops.append(np.array(loop, dtype=np.int64))
-    loops.sort(key=len, reverse=True)
-    return loops
+    return e[cnt[inv.ravel()] == 1]
+
+
+def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArray[np.int64]]:
+    """Connected sets of boundary vertices (one per border or hole), largest first."""
+    bnd = boundary_edges(faces)
+    if len(bnd) == 0:
+        return []
+    g = sp.coo_matrix((np.ones(len(bnd)), (bnd[:, 0], bnd[:, 1])), shape=(n_vertices, n_vertices))
+    _, lab = connected_components(g, directed=False)
+    verts = np.unique(bnd)
+    comps = [verts[lab[verts] == k] for k in np.unique(lab[verts])]
+    comps.sort(key=len, reverse=True)
+    return comps
