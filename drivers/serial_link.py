@@ -14,7 +14,7 @@ import time
 
 import serial
 
-from drivers.errors import ConnectionLost, DeviceNotFound, DevicePermissionDenied, ProtocolError
+from drivers.errors import ConnectionLost, DeviceNotFound, DevicePermissionDenied, DeviceTimeout, ProtocolError
 
 DEFAULT_BAUDRATE = 115200
 MAX_LINE_BYTES = 256  # longer lines are discarded whole: memory stays bounded whatever arrives
@@ -94,6 +94,9 @@ class SerialLink:
             try:
                 port.write(data)
                 port.flush()
+            except serial.SerialTimeoutException as exc:
+                raise DeviceTimeout(f"writing to {self.url} timed out: is the board's USB serial chip stuck? "
+                                    f"Unplug and replug it") from exc
             except (serial.SerialException, OSError) as exc:
                 raise self._lost(exc) from exc
 

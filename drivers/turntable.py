@@ -388,6 +388,22 @@ class Turntable:
         if decision.unlock:
             self._command("$X", timeout)
 
+    def command(self, line: str, timeout_s: float | None = None) -> list[str]:
+        """Send one raw line (G-code or ``$`` command) and return the lines GRBL sent before its ``ok``.
+
+        For technicians and diagnostics; error:N raises DeviceReportedError with GRBL's message.
+        """
+        replies = self._command(line, timeout_s)
+        out: list[str] = []
+        for m in replies:
+            if isinstance(m, grbl.Setting):
+                out.append(f"${m.number}={m.value:g}")
+            elif isinstance(m, grbl.Feedback):
+                out.append(f"[{m.key}:{m.text}]")
+            elif isinstance(m, grbl.StartupEcho):
+                out.append(f">{m.text}:ok")
+        return out
+
     # --- settings --------------------------------------------------------------------------------------
 
     def read_settings(self, timeout_s: float | None = None) -> TurntableSettings:
