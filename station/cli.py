@@ -21,6 +21,7 @@ COMMANDS: tuple[str, ...] = (
     "station.cmd_doctor",
     "station.cmd_session",
     "station.cmd_capture",
+    "station.cmd_reprocess",
 )
 
 EXIT_USER_ERROR = 2
