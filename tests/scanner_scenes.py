@@ -7,13 +7,18 @@ Implements simulator.scanner_device.FrameSource.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.scanner import Scanner
 from pipeline.geometry import RANGE_SIZE, RGB_SIZE, Intrinsics, pixel_rays
+from simulator.scanner_device import ScannerDevice
+from simulator.tcp_server import serve_tcp
+from simulator.usb_backend import DEFAULT_MAX_IN_TRANSFER, EmulatedUsbBackend
 
 SCALE_MM = 1.0 / 64.0
 
@@ -83,3 +88,25 @@ class SphereWallScene:
         rgb[:] = (60 + 120 * checker)[:, None]
         rgb[sphere_c] = np.array([220.0, 150.0, 120.0]) * shade[sphere_c, None]
         return SceneCapture(range_mm, rgb.reshape(RGB_SIZE, RGB_SIZE, 3).round().astype(np.uint8))
+
+
+TRANSPORTS = ("usb", "usb-chunked", "tcp")
+
+
+@contextmanager
+def emulated_scanner(transport: str, device: ScannerDevice, *, timeout_s: float = 1.0,
+                     attempts: int = 3) -> Iterator[Scanner]:
+    """The real driver connected to ``device`` through the pyusb-backend emulator ("usb";
+    "usb-chunked" sends at most 4 kB per USBTMC transfer) or the TCP emulator ("tcp")."""
+    if transport == "tcp":
+        server = serve_tcp(device)
+        try:
+            with Scanner.open(server.uri, timeout_s=timeout_s, attempts=attempts) as sc:
+                yield sc
+        finally:
+            server.shutdown()
+        return
+    chunk = 4096 if transport == "usb-chunked" else DEFAULT_MAX_IN_TRANSFER
+    backend = EmulatedUsbBackend(device, max_in_transfer=chunk)
+    with Scanner.open("usb://1209:FACE", backend=backend, timeout_s=timeout_s, attempts=attempts) as sc:
+        yield sc
