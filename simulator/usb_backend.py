@@ -84,6 +84,7 @@ class UsbtmcFunction:
         self._in_pending = memoryview(b"")  # rest of the current Bulk-IN transfer
         self._nbytes_txd = 0
         self._zlp = False  # a zero-length packet is queued after an abort
+        self.class_requests: list[int] = []  # bRequest of every class request, for tests to inspect
 
     # ---- bulk -----------------------------------------------------------------------
 
@@ -193,6 +194,7 @@ class UsbtmcFunction:
     def class_request(self, request: int, value: int, index: int) -> bytes:
         with self._lock:
             self._alive()
+            self.class_requests.append(request)
             S = usbtmc.Status
             if request == usbtmc.Request.INITIATE_ABORT_BULK_OUT:
                 if self._out_partial and value == self._last_out_btag:
