@@ -6,6 +6,7 @@ header claiming a huge block must be refused without allocating it."""
 from __future__ import annotations
 
 import array
+import contextlib
 import socket
 import struct
 import tracemalloc
@@ -35,10 +36,8 @@ any_bytes = st.one_of(st.binary(max_size=120), scpi_like)
 
 
 def only_device_errors(fn: Callable[[], object]) -> None:
-    try:
+    with contextlib.suppress(DeviceError):
         fn()
-    except DeviceError:
-        pass
 
 
 @FUZZ
