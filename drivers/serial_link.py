@@ -123,6 +123,8 @@ class SerialLink:
             port = self._port()
             try:
                 waiting = port.in_waiting
+                if waiting == 0 and time.monotonic() >= deadline:
+                    return None  # a poll with nothing pending must not wait a read slice
                 chunk = port.read(max(1, min(waiting, 4096)))
             except (serial.SerialException, OSError) as exc:
                 raise self._lost(exc) from exc

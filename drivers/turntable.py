@@ -235,6 +235,7 @@ class Turntable:
         """Track push messages whatever exchange they arrive in."""
         if isinstance(msg, grbl.AlarmMessage):
             self._last_alarm = msg.code
+            self.unlock_reason = ""  # a new alarm: earlier advice no longer applies
             if msg.code in grbl.POSITION_LOST_ALARMS:
                 self.position_known = False
         elif isinstance(msg, grbl.Feedback) and msg.key == "MSG" and msg.text == "Reset to continue":
@@ -288,8 +289,9 @@ class Turntable:
                     replies.append(msg)
 
     def _alarm_text(self, code: int | None) -> str:
-        text = grbl.alarm_message(code) if code is not None else "the controller is in its alarm state"
-        return f"turntable alarm: {text} Call clear_alarm() (or abort()) to recover."
+        text = grbl.alarm_message(code) if code is not None else "the controller is in its alarm lock"
+        advice = self.unlock_reason or "call clear_alarm() (or abort()) to recover"
+        return f"turntable alarm: {text}; {advice}."
 
     def _poll(self, timeout_s: float | None = None) -> TurntableStatus:
         """One ``?`` exchange, never faster than ``poll_interval_s``; retried with backoff."""

@@ -3,6 +3,7 @@ driver's typed errors, and absurdly long input never makes the link hold more th
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import tracemalloc
@@ -12,9 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import grbl
-from drivers.errors import DeviceError, ProtocolError
+from drivers.errors import ProtocolError
 from drivers.serial_link import SerialLink
 
+MESSAGE_TYPES = (grbl.Ok, grbl.ErrorReply, grbl.AlarmMessage, grbl.Banner, grbl.Setting, grbl.Feedback,
+                 grbl.StartupEcho, grbl.Empty, grbl.StatusReport)
 coords = st.decimals(min_value=-99999, max_value=99999, places=3, allow_nan=False, allow_infinity=False)
 states = st.sampled_from(["Idle", "Run", "Hold:0", "Hold:1", "Jog", "Alarm", "Door:0", "Door:3", "Check",
                           "Home", "Sleep"])
@@ -74,19 +77,15 @@ def test_setting_lines_round_trip(number: int, value: object) -> None:
 @settings(max_examples=500, deadline=None)
 @given(st.text(max_size=300))
 def test_any_text_raises_only_protocol_error(text: str) -> None:
-    try:
-        grbl.parse_line(text)
-    except ProtocolError:
-        pass
+    with contextlib.suppress(ProtocolError):  # anything else escaping fails the test
+        assert isinstance(grbl.parse_line(text), MESSAGE_TYPES)
 
 
 @settings(max_examples=500, deadline=None)
 @given(st.binary(max_size=300))
 def test_any_bytes_raise_only_protocol_error(raw: bytes) -> None:
-    try:
-        grbl.parse_line(grbl.decode_line(raw))
-    except ProtocolError:
-        pass
+    with contextlib.suppress(ProtocolError):  # anything else escaping fails the test
+        assert isinstance(grbl.parse_line(grbl.decode_line(raw)), MESSAGE_TYPES)
 
 
 @settings(max_examples=300, deadline=None)
@@ -94,10 +93,8 @@ def test_any_bytes_raise_only_protocol_error(raw: bytes) -> None:
        st.text(alphabet="0123456789.,:|-+<>[]$=ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz ",
                max_size=120))
 def test_almost_valid_lines_raise_only_protocol_error(prefix: str, rest: str) -> None:
-    try:
-        grbl.parse_line(prefix + rest)
-    except ProtocolError:
-        pass
+    with contextlib.suppress(ProtocolError):  # anything else escaping fails the test
+        assert isinstance(grbl.parse_line(prefix + rest), MESSAGE_TYPES)
 
 
 @settings(max_examples=200, deadline=None)
@@ -127,7 +124,7 @@ def test_absurdly_long_line_is_discarded_with_bounded_memory() -> None:
         os.write(master, b"\r\nok\r\n")
 
     writer = threading.Thread(target=flood)
-    errors, got = 0, []
+    errors, got = 0, list[bytes]()
     try:
         tracemalloc.start()
         writer.start()
