@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -294,6 +294,15 @@ class Scanner:
             delay = min(delay * 2, 0.25)
 
     def _wait_ready(self, sequence: int, deadline: float, timeout_s: float) -> None:
+        """Block on ``*OPC?`` (the device answers when the scan is done), then confirm with
+        STAT:SCAN?; a device still reporting BUSY is polled with backoff."""
+        try:
+            self._link.write(b"*OPC?\n", self.timeout_s)
+            done = scpi.parse_int(self._link.read(max(0.001, deadline - time.monotonic()), scpi.MAX_TEXT_REPLY))
+        except DeviceTimeout:
+            self._abort_scan(sequence, timeout_s)
+        if done != 1:
+            raise ProtocolError(f"{self.description}: *OPC? answered {done}, expected 1")
         delay = _POLL_MIN_S
         while True:
             st = self.state()
@@ -307,11 +316,14 @@ class Scanner:
                 raise DeviceReportedError(f"{self.description}: scan {sequence} was aborted by the device"
                                           + (": " + "; ".join(str(e) for e in errors) if errors else ""))
             if time.monotonic() + delay > deadline:
-                self._link.write(b"ABOR\n", self.timeout_s)
-                raise DeviceTimeout(f"{self.description}: scan {sequence} not complete after {timeout_s:.3g} s; "
-                                    "aborted it")
+                self._abort_scan(sequence, timeout_s)
             time.sleep(delay)
             delay = min(delay * 2, _POLL_MAX_S)
+
+    def _abort_scan(self, sequence: int, timeout_s: float) -> NoReturn:
+        self._link.write(b"ABOR\n", self.timeout_s)
+        raise DeviceTimeout(f"{self.description}: scan {sequence} not complete after {timeout_s:.3g} s; "
+                            "aborted it")
 
     def _fetch(self, command: bytes, kind: sp.FrameKind, sequence: int) -> tuple[sp.FrameHeader, memoryview]:
         self._link.write(command, self.timeout_s)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+import queue
 import threading
 import time
 from collections import deque
@@ -27,6 +28,7 @@ FIRMWARE = "1.0.0"
 VIVID_SCAN_TIME_S = 0.6
 ERROR_QUEUE_DEPTH = 16
 INPUT_BUFFER_SIZE = 1024
+_WORKER_IDLE_S = 2.0
 
 ERROR_TEXT = {
     0: "No error",
@@ -162,6 +164,8 @@ class ScannerDevice:
         self._blocks: dict[sp.FrameKind, bytes] = {}
         self._generation = 0  # bumped by *RST/ABORt so a late capture is discarded
         self._commands = self._command_table()
+        self._jobs: queue.SimpleQueue[tuple[dict[str, float], int, int, int]] = queue.SimpleQueue()
+        self._worker_running = False
 
     # ---- state helpers -------------------------------------------------------------
 
@@ -214,9 +218,23 @@ class ScannerDevice:
             self._ready_at = time.monotonic() + self.scan_time_s
             settings = dict(self._settings)
             seq, gen, trig = self._sequence, self._generation, self.now_us()
-        threading.Thread(target=self._capture, args=(settings, seq, gen, trig), daemon=True,
-                         name=f"scanner-capture-{seq}").start()
+            self._jobs.put((settings, seq, gen, trig))
+            if not self._worker_running:  # one worker serves all scans; it exits when idle
+                self._worker_running = True
+                threading.Thread(target=self._worker, daemon=True, name="scanner-capture").start()
         return None
+
+    def _worker(self) -> None:
+        while True:
+            try:
+                job = self._jobs.get(timeout=_WORKER_IDLE_S)
+            except queue.Empty:
+                with self._lock:
+                    if self._jobs.empty():
+                        self._worker_running = False
+                        return
+                continue
+            self._capture(*job)
 
     def _capture(self, settings: dict[str, float], seq: int, gen: int, trigger_us: int) -> None:
         try:
