@@ -20,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers import scanner_protocol as sp
+import drivers.scanner_protocol as sp
 
 MANUFACTURER = "FACESCAN"
 MODEL = "VIVID-E1"

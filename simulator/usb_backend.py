@@ -18,7 +18,7 @@ from typing import Any
 import usb.backend
 import usb.core
 
-from drivers import usbtmc
+import drivers.usbtmc as usbtmc
 from simulator.scanner_device import MANUFACTURER, MODEL, ScannerDevice, ScpiSession
 
 VID = 0x1209
