@@ -371,8 +371,8 @@ class Renderer:
             z[bg] = np.nan
             res.depth_mm = z
         if "normal" in outputs:
+            # Unit length from the shader, to half-float precision (~1e-3).
             nrm = np.frombuffer(raw["normal"], np.float16).reshape(h, w, 4)[:, :, :3].astype(np.float32)
-            nrm /= np.maximum(np.linalg.norm(nrm, axis=2, keepdims=True), 1e-6)
             nrm[bg] = np.nan
             res.normal = nrm
         return res

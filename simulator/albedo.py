@@ -82,7 +82,7 @@ def lip_mask(x: F64, y: F64, lay: FaceLayout) -> F64:
 
 def albedo_texture(p: Identity, lay: FaceLayout, x: F64, y: F64, z: F64, alpha: F64) -> NDArray[np.uint8]:
     """Texture (H, W, 3) uint8 RGB for texels whose base-surface points are (x, y, z) at azimuth alpha."""
-    from simulator.head import eye_fissure
+    from simulator.head import eye_fissure, nostril_weights
 
     rng = np.random.default_rng(p.texture_seed)
     shape = x.shape
@@ -118,6 +118,10 @@ def albedo_texture(p: Identity, lay: FaceLayout, x: F64, y: F64, z: F64, alpha: 
         eye = SCLERA * (1 - iris) + np.asarray(p.iris_rgb) * iris_pat[..., None] * iris
         eye = eye * (1 - pupil) + PUPIL * pupil
         col = col * (1 - fis[..., None]) + eye * fis[..., None]
+    # Nostrils: the cavities look (and are, for the laser) dark.
+    pts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    nostril = nostril_weights(pts, p, lay).reshape(shape)
+    col *= (1.0 - 0.95 * np.clip(nostril * 2.5, 0.0, 1.0))[..., None]
     # Scalp hair.
     hair = hair_mask(x, y, z, alpha, lay)[..., None]
     hair_tex = hair_col * (1.0 + 0.35 * _value_noise(shape, 2, rng))[..., None]

@@ -36,8 +36,8 @@ F64 = NDArray[np.float64]
 ANCESTRIES = ("european", "african", "east_asian", "south_asian")
 # Star centre of the base surface (head frame, mm); inside every base solid.
 CENTRE = np.array([0.0, -15.0, 15.0])
-N_AZIMUTH = 160       # columns around the head (even: the front midline is a vertex column)
-N_ELEVATION = 84      # rings from chin-neck to crown (poles added separately)
+N_AZIMUTH = 140       # columns around the head (even: the front midline is a vertex column)
+N_ELEVATION = 76      # rings from chin-neck to crown (poles added separately)
 ELEVATION_LIMIT_DEG = 86.0
 TEXTURE_SIZE = (768, 1024)   # (rows, columns) of the albedo texture
 
@@ -447,7 +447,7 @@ def _nose(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) -> F64:
     return _smax(body, zb + alae, 1.5) - groove
 
 
-def _nostril_weights(v: F64, p: Identity, lay: FaceLayout) -> F64:
+def nostril_weights(v: F64, p: Identity, lay: FaceLayout) -> F64:
     """Smooth weight (0…1) of the two nostril openings on the nose underside."""
     nx = 0.42 * lay.alar_x
     ny = lay.subnasale_y + 3.0
@@ -482,7 +482,7 @@ def _nostrils(v: F64, p: Identity, lay: FaceLayout) -> F64:
     """Push the nose underside up and back into the nose, opening two downward-facing cavities."""
     direction = np.array([0.0, 1.0, -0.45])
     direction /= np.linalg.norm(direction)
-    return v + (7.0 * _nostril_weights(v, p, lay))[:, None] * direction
+    return v + (7.0 * nostril_weights(v, p, lay))[:, None] * direction
 
 
 def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32], NDArray[np.float32], F64]:
@@ -574,7 +574,7 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
 
 
 def build_head(identity: Identity) -> HeadModel:
-    """Mesh, texture and landmarks of a virtual subject (about 27k triangles)."""
+    """Mesh, texture and landmarks of a virtual subject (about 21k triangles)."""
     from simulator.albedo import albedo_texture
 
     lay = face_layout(identity)
