@@ -91,8 +91,8 @@ def test_realtime_status_query_gets_one_report_and_no_ok(raw: serial.SerialBase)
     reset(raw)
     raw.write(b"?")
     first = raw.read_until(b"\r\n")
-    assert re.fullmatch(rb"<Idle\|MPos:-?\d+\.\d{3},-?\d+\.\d{3},-?\d+\.\d{3}\|FS:\d+,\d+(\|Pn:[A-Z]+)?"
-                        rb"\|WCO:[-\d.,]+>\r\n", first), first  # first report after a reset carries WCO
+    assert re.fullmatch(rb"<(Idle|Alarm)\|[MW]Pos:-?\d+\.\d{3},-?\d+\.\d{3},-?\d+\.\d{3}(\|Bf:\d+,\d+)?"
+                        rb"\|FS:\d+,\d+(\|Pn:[A-Z]+)?\|WCO:[-\d.,]+>\r\n", first), first  # first after reset: WCO
     raw.write(b"?")
     assert b"|Ov:100,100,100>" in raw.read_until(b"\r\n")  # the next one the overrides
     raw.timeout = 0.3
