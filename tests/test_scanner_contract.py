@@ -7,7 +7,8 @@ emulator-only tests at the end also check the decoded frames against the scene's
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from typing import Any
 
 import numpy as np
 import pytest
@@ -130,3 +131,39 @@ def test_refused_setting_raises_with_error_queue_text() -> None:
         sc.write_text("INIT:SCAN")  # settings are locked while the laser sweeps
         with pytest.raises(DeviceReportedError, match=r'-221,"Settings conflict; settings cannot change'):
             sc.configure(gain_db=3.0)
+
+
+class Recording:
+    """A FrameSource that passes captures through and keeps the last one to compare with."""
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+        self.last: Any = None
+
+    def capture(self, settings: Mapping[str, float]) -> Any:
+        self.last = self.source.capture(settings)
+        return self.last
+
+
+@pytest.fixture(scope="module")
+def sim_world() -> Iterator[Any]:
+    world_module = pytest.importorskip("simulator.world")
+    world = world_module.SimWorld(seed=3, target="sphere")
+    yield world
+    world.close()
+
+
+@pytest.mark.parametrize("transport", ["usb", "tcp"])
+def test_simworld_frames_arrive_bit_exact(sim_world: Any, transport: str) -> None:
+    """The simulated optics (simulator.world.SimWorld) as the emulator's FrameSource."""
+    source = Recording(sim_world)
+    with emulated_scanner(transport, ScannerDevice(source), timeout_s=5.0) as sc:
+        settings = sc.configure(focus_mm=1000.0, fov_deg=24.0)
+        result = sc.scan(timeout_s=60.0)
+    sent = source.last
+    assert sent is not None and sent.truth.settings == settings.as_dict()
+    mm = result.range.mm()
+    assert result.range.valid.sum() > 500
+    assert np.array_equal(np.isnan(mm), np.isnan(sent.range_mm))
+    assert np.array_equal(mm[~np.isnan(mm)], sent.range_mm[~np.isnan(sent.range_mm)])
+    assert np.array_equal(result.rgb.pixels, sent.rgb)
