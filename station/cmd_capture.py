@@ -80,7 +80,7 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.time_scale:
         sim_options["time_scale"] = args.time_scale
     if args.motion_mm is not None:
-        sim_options["motion_mm"] = args.motion_mm
+        sim_options["scan_motion"] = {2: args.motion_mm}
     try:
         result = run_capture(cfg, out, simulate=args.simulate, resume=bool(args.resume),
                              interactive=not args.non_interactive, sim_options=sim_options)
@@ -109,5 +109,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sim.add_argument("--time-scale", type=float, default=None,
                      help="run the simulated devices' clocks this many times faster (default real time)")
     sim.add_argument("--motion-mm", type=float, default=None,
-                     help="simulated subject motion between scans, mm (exercises the motion gate)")
+                     help="the simulated subject moves this far (mm) during the first scan of the second "
+                          "view, to show the motion gate and an automatic retake")
     p.set_defaults(func=_cmd)

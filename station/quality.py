@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from pipeline.geometry import Intrinsics
+from pipeline.geometry import Intrinsics, range_to_points
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -28,15 +28,16 @@ class GateThresholds:
     """Limits of the quality gates (mm, mm², fractions). Defaults suit a face at about 1 m."""
 
     min_valid_fraction: float = 0.85      # valid samples / face-region area
-    max_hole_mm2: float = 600.0           # largest interior hole (eyebrows and nostrils drop out)
+    max_hole_mm2: float = 400.0           # largest interior hole (pupils, brows and nostrils drop out)
     max_noise_mm: float = 0.6             # robust local-plane residual σ
-    max_motion_mm: float = 1.5            # subject motion between the scan and its quick re-scan
+    max_motion_mm: float = 1.0            # subject motion between the scan and its quick re-scan
     standoff_min_mm: float = 700.0        # median face depth must lie in this window
     standoff_max_mm: float = 1300.0
     max_focus_error_mm: float = 150.0     # |focus setting − median face depth| (half the depth of field)
     max_clipped_fraction: float = 0.05    # saturated or black RGB pixels in the face region
     min_face_area_mm2: float = 8000.0     # smaller near components are not a face (hand, noise)
     face_depth_mm: float = 220.0          # depth band behind the nearest surface that counts as face
+    face_radius_mm: float = 95.0          # the face: within this distance of its most protruding point
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -100,13 +101,24 @@ def pixel_area_mm2(depth_mm: float | F64, K: Intrinsics) -> float | F64:
     return (np.asarray(depth_mm) / K.fx) * (np.asarray(depth_mm) / K.fy)
 
 
+def _largest_component(mask: Mask) -> Mask:
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return np.zeros(mask.shape, dtype=bool)
+    sizes = ndimage.sum_labels(mask, labels, index=np.arange(1, n + 1))
+    return np.asarray(labels == int(np.argmax(sizes)) + 1)
+
+
 def face_region(range_mm: F32 | F64, K: Intrinsics, th: GateThresholds) -> tuple[Mask, Mask]:
-    """Find the face: the largest connected component of valid samples near the front surface.
+    """Find the face: the largest connected surface near the front, around its most protruding point.
 
     Samples deeper than ``face_depth_mm`` behind the robust nearest depth (1st percentile)
-    are background. Returns ``(component, region)``: the valid samples of the largest
-    8-connected component, and the same with its interior holes filled (the area the face
-    covers, holes included). Both are all-False when no component reaches ``min_face_area_mm2``.
+    are background. Of the largest 8-connected component, the samples within
+    ``face_radius_mm`` (3-D) of its nearest point (the nose tip, or the cheek in a side
+    view) are the face; this leaves out the neck, whose shadow under the chin is no hole
+    in the face. Returns ``(component, region)``: the face's valid samples, and the same
+    with interior holes filled (the area the face covers). Both are all-False when the face
+    is smaller than ``min_face_area_mm2``.
     """
     valid = np.isfinite(range_mm)
     empty = np.zeros(range_mm.shape, dtype=bool)
@@ -114,12 +126,14 @@ def face_region(range_mm: F32 | F64, K: Intrinsics, th: GateThresholds) -> tuple
         return empty, empty
     near_z = float(np.percentile(range_mm[valid], 1.0))
     near = valid & (np.where(valid, range_mm, np.inf) <= near_z + th.face_depth_mm)
-    labels, n = ndimage.label(near, structure=np.ones((3, 3), dtype=bool))
-    if n == 0:
+    component = _largest_component(near)
+    if not component.any():
         return empty, empty
-    sizes = ndimage.sum_labels(near, labels, index=np.arange(1, n + 1))
-    best = int(np.argmax(sizes)) + 1
-    component = labels == best
+    pts = range_to_points(np.asarray(range_mm, dtype=np.float64), K)
+    zc = np.where(component, range_mm, np.inf)
+    tip = pts[np.unravel_index(int(np.argmin(zc)), zc.shape)]
+    dist = np.linalg.norm(np.where(component[:, :, None], pts, np.inf) - tip, axis=2)
+    component = _largest_component(component & (dist <= th.face_radius_mm))
     z_med = float(np.median(range_mm[component]))
     if float(component.sum()) * float(pixel_area_mm2(z_med, K)) < th.min_face_area_mm2:
         return empty, empty
@@ -174,33 +188,71 @@ def depth_noise_mm(range_mm: F32 | F64, mask: Mask) -> float:
     return 1.4826 * mad / 6.0
 
 
-def subject_motion_mm(range_mm: F32 | F64, rescan_mm: F32 | F64, mask: Mask, K: Intrinsics) -> float:
-    """Rigid subject motion (mm) between a scan and a quick re-scan from the same angle.
+def _register_depth(z1: F64, z2: F64, use: Mask, p0: F64, max_grad: float, iters: int = 8) -> F64:
+    """Gauss–Newton fit of (du, dv, dz) with z2(u + du, v + dv) − dz ≈ z1(u, v) over ``use`` pixels.
 
-    The in-image shift comes from phase correlation of the two depth maps (mean-filled
-    outside the face so the silhouette drives it); after undoing that shift the median depth
-    difference over the face gives the motion along the view direction. The result is the
-    length of the combined shift in mm at the face's depth.
+    du, dv in range pixels, dz in mm. Uses z1's gradient (inverse-compositional style) and
+    drops steep pixels (depth gradient above ``max_grad`` mm per pixel: silhouettes) and
+    residual outliers (3 × MAD) at every step.
     """
-    both = mask & np.isfinite(range_mm) & np.isfinite(rescan_mm)
-    if both.sum() < 50:
+    grads = np.gradient(z1)
+    gv, gu = np.asarray(grads[0], dtype=np.float64), np.asarray(grads[1], dtype=np.float64)
+    h, w = z1.shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    z2f = np.where(np.isfinite(z2), z2, np.nan).astype(np.float32)
+    p = p0.astype(np.float64).copy()
+    base = use & np.isfinite(gu) & np.isfinite(gv) & (np.hypot(gu, gv) < max_grad)
+    for _ in range(iters):
+        warped = cv2.remap(z2f, uu + np.float32(p[0]), vv + np.float32(p[1]), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        r: F64 = np.asarray(warped, dtype=np.float64) - p[2] - z1
+        ok = base & np.isfinite(r)
+        if ok.sum() < 50:
+            break
+        med = float(np.median(r[ok]))
+        mad = 1.4826 * float(np.median(np.abs(r[ok] - med))) + 1e-3
+        ok &= np.abs(r - med) <= 3.0 * mad + 0.05
+        J = np.column_stack([gu[ok], gv[ok], -np.ones(int(ok.sum()))])
+        delta, *_ = np.linalg.lstsq(J, -r[ok], rcond=None)
+        p += delta
+        if np.abs(delta).max() < 1e-3:
+            break
+    return p
+
+
+def subject_motion_mm(range_mm: F32 | F64, rescan_mm: F32 | F64, mask: Mask, K: Intrinsics,
+                      bands: int = 4) -> float:
+    """Subject motion (mm) between a scan and a quick re-scan from the same angle.
+
+    The re-scan is registered to the scan (in-image shift and depth shift, see
+    :func:`_register_depth`) over the whole face, then separately over ``bands`` column
+    bands: the laser stripe sweeps across the columns, so a subject who moves during the
+    sweep shows a different displacement in each band. The result is the largest band
+    displacement, converted to mm at the face's depth.
+    """
+    z1 = np.asarray(range_mm, dtype=np.float64)
+    z2 = np.asarray(rescan_mm, dtype=np.float64)
+    use = mask & np.isfinite(z1) & np.isfinite(z2)
+    if use.sum() < 100:
         return float("nan")
-    z_med = float(np.median(range_mm[both]))
-    a = np.where(mask & np.isfinite(range_mm), range_mm, z_med + 150.0).astype(np.float64)
-    b = np.where(np.isfinite(rescan_mm), rescan_mm, z_med + 150.0).astype(np.float64)
-    a = np.minimum(a, z_med + 150.0)
-    b = np.minimum(b, z_med + 150.0)
-    win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_64F)
-    (du, dv), _ = cv2.phaseCorrelate(a, b, win)
-    # Undo the in-image shift, then compare depths where both scans see the face.
-    M = np.array([[1.0, 0.0, -du], [0.0, 1.0, -dv]])
-    b_raw = np.where(np.isfinite(rescan_mm), rescan_mm, np.nan).astype(np.float32)
-    b_back = cv2.warpAffine(b_raw, M, a.shape[::-1], flags=cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-    ok = mask & np.isfinite(range_mm) & np.isfinite(b_back)
-    dz = float(np.median(b_back[ok] - range_mm[ok])) if ok.sum() >= 50 else 0.0
-    lateral = np.hypot(du * z_med / K.fx, dv * z_med / K.fy)
-    return float(np.hypot(lateral, dz))
+    z_med = float(np.median(z1[use]))
+    px_x, px_y = z_med / K.fx, z_med / K.fy
+
+    def length(p: F64) -> float:
+        return float(np.sqrt((p[0] * px_x) ** 2 + (p[1] * px_y) ** 2 + p[2] ** 2))
+
+    max_grad = 2.5 * px_x  # slopes steeper than ~68° are silhouettes, not surface
+    g = _register_depth(z1, z2, use, np.zeros(3), max_grad)
+    worst = length(g)
+    cols = np.nonzero(use.any(axis=0))[0]
+    edges = np.linspace(cols[0], cols[-1] + 1, bands + 1).astype(int)
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        band = use.copy()
+        band[:, :lo] = False
+        band[:, hi:] = False
+        if band.sum() >= 150:
+            worst = max(worst, length(_register_depth(z1, z2, band, g, max_grad)))
+    return worst
 
 
 def clipped_fraction(rgb: NDArray[np.uint8], region_range: Mask) -> tuple[float, float]:

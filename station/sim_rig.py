@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.session_format import Calibration, utc_now
+from pipeline.session_format import Calibration
 from simulator.grbl_emulator import Faults as GrblFaults
 from simulator.grbl_emulator import GrblEmulator
 from simulator.scanner_device import VIVID_SCAN_TIME_S, ScannerDevice
@@ -34,20 +34,7 @@ if TYPE_CHECKING:
     from simulator.world import SimWorld
 
 TRUTH_KEEP = 64
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist()) if x.size <= 64 else None
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, int | float | str | bool) or x is None:
-        return x
-    return None
+SPHERE_CENTRE_MODEL_MM = (0.0, 0.0, 90.0)
 
 
 class _RecordingSource:
@@ -57,8 +44,10 @@ class _RecordingSource:
     up from the frame it received (no side channel through the device protocol).
     """
 
-    def __init__(self, world: SimWorld) -> None:
+    def __init__(self, world: SimWorld, scan_motion: Mapping[int, float] | None = None) -> None:
         self.world = world
+        self.scan_motion = dict(scan_motion or {})
+        self.captures = 0
         self._lock = threading.Lock()
         self._truth: OrderedDict[str, Any] = OrderedDict()
 
@@ -67,6 +56,11 @@ class _RecordingSource:
         return hashlib.sha1(np.ascontiguousarray(rgb, dtype=np.uint8).tobytes()).hexdigest()
 
     def capture(self, settings: Mapping[str, float]) -> Any:
+        with self._lock:
+            index = self.captures
+            self.captures += 1
+        if index in self.scan_motion:
+            self.world.inject_scan_motion(self.scan_motion[index])
         cap = self.world.capture(settings)
         with self._lock:
             self._truth[self.key(cap.rgb)] = cap.truth
@@ -91,6 +85,7 @@ class SimRig:
     scanner_backend: EmulatedUsbBackend | None
     tcp: ScannerTcpServer | None
     time_scale: float
+    sphere_radius_mm: float = 60.0
     _stopped: bool = field(default=False, repr=False)
 
     # -- driver access
@@ -124,19 +119,46 @@ class SimRig:
         truth = self.source.truth_for(rgb)
         if truth is None:
             return None
-        return {"table_angle_deg": float(truth.table_angle_deg),
+        return {"capture_index": int(truth.capture_index), "subject": str(truth.subject),
+                "table_angle_deg": float(truth.table_angle_deg),
+                "moved_during_scan_mm": float(truth.moved_during_scan_mm),
+                "landmark_visible": {k: bool(v) for k, v in truth.landmark_visible.items()},
                 "landmarks_px": {k: [float(v[0]), float(v[1])] for k, v in truth.landmarks_px.items()},
                 "clicked_landmarks_px": {k: [float(v[0]), float(v[1])]
                                          for k, v in truth.clicked_landmarks_px.items()},
                 "T_scanner_from_head": np.asarray(truth.T_scanner_from_head).tolist()}
 
     def calibration(self) -> Calibration:
-        """The simulator's exact scanner projection and turntable axis (source "simulator")."""
-        K = self.world.intrinsics
-        p, d = self.world.axis_point_mm, self.world.axis_direction
-        return Calibration(range_intrinsics=K, axis_point_mm=(float(p[0]), float(p[1]), float(p[2])),
-                           axis_direction=(float(d[0]), float(d[1]), float(d[2])),
-                           id=f"sim-{self.world.seed}", source="simulator", created=utc_now(), residuals={})
+        """The simulator's true scanner projection and turntable axis (source "simulator")."""
+        return self.world.calibration()
+
+    # -- calibration targets (station calibrate --simulate)
+    def place_target(self, name: str) -> None:
+        """Put a calibration target on the table: "sphere" (off the axis, so it circles) or "checkerboard"."""
+        from simulator.targets import checkerboard_target, sphere_target
+
+        if name == "sphere":
+            # Off-centre, as an operator places it: its centre then circles the axis.
+            mesh = sphere_target(self.sphere_radius_mm, centre_model_mm=SPHERE_CENTRE_MODEL_MM)
+        elif name == "checkerboard":
+            mesh = checkerboard_target()
+        else:
+            raise ValueError(f"unknown calibration target {name!r}")
+        self.world.mesh = mesh
+
+    def axis_errors(self, cal: Calibration) -> dict[str, float]:
+        """How far a fitted calibration is from the simulator's true set-up (mm, degrees)."""
+        p_true = np.asarray(self.world.axis_point_mm, dtype=np.float64)
+        d_true = np.asarray(self.world.axis_direction, dtype=np.float64)
+        d_true = d_true / np.linalg.norm(d_true)
+        p = np.asarray(cal.axis_point_mm, dtype=np.float64)
+        d = np.asarray(cal.axis_direction, dtype=np.float64)
+        w = p - p_true
+        off = float(np.linalg.norm(w - (w @ d_true) * d_true))  # distance of the fitted point from the true axis
+        ang = float(np.degrees(np.arccos(np.clip(abs(d @ d_true) / np.linalg.norm(d), -1.0, 1.0))))
+        K, Kt = cal.range_intrinsics, self.world.intrinsics
+        return {"axis_point_error_mm": off, "axis_direction_error_deg": ang,
+                "focal_length_error_pct": 100.0 * (K.fx / Kt.fx - 1.0)}
 
     # -- lifetime
     def stop(self) -> None:
@@ -146,6 +168,7 @@ class SimRig:
         if self.tcp is not None:
             self.tcp.shutdown()
         self.grbl.stop()
+        self.world.close()
 
     def __enter__(self) -> SimRig:
         return self
@@ -155,25 +178,28 @@ class SimRig:
 
 
 def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0, motion_mm: float = 0.0,
-              target: str | None = None, scanner_faults: ScannerFaults | None = None,
-              grbl_faults: GrblFaults | None = None, world: SimWorld | None = None,
-              serial: str = "VV000001") -> SimRig:
+              scan_motion: Mapping[int, float] | None = None, target: str | None = None,
+              scanner_faults: ScannerFaults | None = None, grbl_faults: GrblFaults | None = None,
+              world: SimWorld | None = None, serial: str = "VV000001", calibration_error: float = 0.0) -> SimRig:
     """Start the simulated scanner and turntable.
 
     seed: virtual subject; transport: "usb" (pyusb backend, in process) or "tcp" (socket);
     time_scale: device clocks run this many times faster than real (the turntable's motion
-    and the scanner's 0.6 s sweep); motion_mm: seeded subject motion between scans;
+    and the scanner's 0.6 s sweep); motion_mm: σ of the subject's seeded small motion
+    between views; scan_motion: capture index → mm the subject moves during that scan
+    (each view is a scan and a quick re-scan: index 2 is the second view's first scan);
     target: "sphere" or "checkerboard" puts a calibration target on the table instead of
-    a subject; faults: armed fault injections of the device layer, for tests.
+    a subject; calibration_error: scale of the seeded difference between the true and the
+    nominal set-up; faults: armed fault injections of the device layer, for tests.
     """
     if transport not in ("usb", "tcp"):
         raise ValueError(f"transport must be 'usb' or 'tcp', got {transport!r}")
     if world is None:
         from simulator.world import SimWorld
 
-        world = SimWorld(seed=seed, target=target, motion_mm=motion_mm)
+        world = SimWorld(seed=seed, target=target, motion_mm=motion_mm, calibration_error=calibration_error)
     w = world
-    source = _RecordingSource(w)
+    source = _RecordingSource(w, scan_motion)
     device = ScannerDevice(source, serial=serial, scan_time_s=VIVID_SCAN_TIME_S / time_scale,
                            faults=scanner_faults)
     grbl = GrblEmulator(time_scale=time_scale, on_position=w.set_table_angle, faults=grbl_faults, seed=seed)
@@ -189,5 +215,6 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
             uri = tcp.uri
     except BaseException:
         grbl.stop()
+        w.close()
         raise
     return SimRig(w, grbl, device, source, uri, backend, tcp, time_scale)

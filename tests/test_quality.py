@@ -96,6 +96,16 @@ def test_motion_between_scan_and_rescan(shift: tuple[float, float, float]) -> No
     assert rep.gate("motion").reason.startswith("the subject moved")
 
 
+def test_motion_during_the_sweep_is_seen_in_one_band() -> None:
+    """The stripe sweeps across columns: a subject who moves half-way shows it in the later columns only."""
+    z0 = ellipsoid_depth()
+    moved = ellipsoid_depth(center=(0.0, 0.0, 1003.0))
+    z1 = z0.copy()
+    z1[:, 100:] = moved[:, 100:]
+    comp, _ = face_region(z0, K, TH)
+    assert subject_motion_mm(z0, z1, comp, K) == pytest.approx(3.0, abs=0.4)
+
+
 def test_standoff_and_focus() -> None:
     far = ellipsoid_depth(center=(0.0, 0.0, 1600.0))
     rep = evaluate_view(far, grey_rgb(), K, focus_mm=1000.0, th=TH)
