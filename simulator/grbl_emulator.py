@@ -5,7 +5,7 @@ symlink such as /dev/serial/by-id would be) with pyserial as a real serial port.
 byte as GRBL 1.1h does (see /work/shared/reference/grbl-1.1h-observed.md):
 
 - ``\\r\\n`` line endings, no echo, one ``ok``/``error:N`` per line, real-time bytes ``? ! ~ 0x18``
-  handled at once with no ``ok``; a 128-byte receive ring (127 usable) fed at the 115200-baud wire rate,
+  handled at once with no ``ok``; a 128-byte receive buffer fed at the 115200-baud wire rate,
   so bytes beyond it are dropped as on the real board;
 - banner ``\\r\\nGrbl 1.1h ['$' for help]\\r\\n`` about 27 ms after a reset, bytes received while booting
   are lost; reset while moving gives ``ALARM:3`` and the alarm lock;
@@ -46,7 +46,7 @@ from types import TracebackType
 VERSION_LINE = "[VER:1.1h.20190830:]"
 OPTIONS_LINE = "[OPT:V,15,128]"
 BANNER = "Grbl 1.1h ['$' for help]"
-RX_RING = 128  # GRBL's ring buffer; one slot stays empty, so 127 bytes fit
+RX_BUFFER = 128  # RX_BUFFER_SIZE; GRBL's ring has one spare slot, so all 128 bytes are usable
 PLANNER_BLOCKS = 15
 LINE_BUFFER = 80
 BOOT_DELAY_S = 0.027
@@ -141,7 +141,14 @@ class _Block:
 
 
 class GrblEmulator:
-    """GRBL 1.1h on a pty, run in a background thread. Use as a context manager or start()/stop()."""
+    """GRBL 1.1h on a pty, run in a background thread. Use as a context manager or start()/stop().
+
+    ``settings`` override the build defaults (DEFAULT_SETTINGS, what a blank EEPROM restores);
+    ``on_position(machine_deg)`` is called from the emulator thread whenever the reported step position
+    changes; ``faults`` may be changed at any time; ``eeprom_path`` persists settings and G54 as JSON;
+    ``floating_pins`` is what ``Pn:`` lists (the reference board's floating inputs by default);
+    ``seed`` fixes the random start delays (``idle_start_probability``) and the garbage bytes.
+    """
 
     def __init__(
         self,
@@ -429,7 +436,7 @@ class GrblEmulator:
                 self._cycle_start()
             elif byte >= 0x80:
                 continue  # extended real-time commands (overrides, jog cancel): not emulated
-            elif len(self._rx) >= RX_RING - 1:
+            elif len(self._rx) >= RX_BUFFER:
                 self.rx_overflow_bytes += 1
             else:
                 self._rx.append(byte)
@@ -549,7 +556,7 @@ class GrblEmulator:
             parts.append("WPos:" + ",".join(f"{m - w:.3f}" for m, w in zip(mpos, wco, strict=True)))
         if mask & 2:
             parts.append(f"Bf:{PLANNER_BLOCKS - len(self._planner) - (self._block is not None)},"
-                         f"{RX_RING - 1 - len(self._rx)}")
+                         f"{RX_BUFFER - len(self._rx)}")
         parts.append(f"FS:{round(self._speed * 60)},0")
         if self.floating_pins:
             parts.append("Pn:" + self.floating_pins)

@@ -263,3 +263,20 @@ def test_receive_buffer_drops_bytes_beyond_128_while_planner_is_full() -> None:
         finally:
             ser.close()
         assert emu.rx_overflow_bytes > 0
+
+
+def test_wco_and_overrides_refresh_like_the_firmware() -> None:
+    # GRBL 1.1 config.h: WCO and Ov refresh every 10 reports when idle (30 / 20 when busy); after a
+    # report with WCO the overrides follow in the next one.
+    with GrblEmulator() as emu:
+        ser = serial.serial_for_url(emu.port, baudrate=115200, timeout=1.0)
+        try:
+            reset(ser)
+            reports = []
+            for _ in range(40):
+                ser.write(b"?")
+                reports.append(ser.read_until(b"\r\n"))
+        finally:
+            ser.close()
+    assert [i for i, r in enumerate(reports) if b"|WCO:" in r] == [0, 10, 20, 30]
+    assert [i for i, r in enumerate(reports) if b"|Ov:" in r] == [1, 11, 21, 31]
