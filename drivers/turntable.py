@@ -34,7 +34,6 @@ from types import TracebackType
 
 from drivers import grbl
 from drivers.errors import (
-    ConnectionLost,
     DeviceError,
     DeviceReportedError,
     DeviceTimeout,
@@ -622,7 +621,6 @@ class Turntable:
 
 
 __all__ = [
-    "ConnectionLost",
     "Turntable",
     "TurntableRequestError",
     "TurntableSettings",

@@ -152,3 +152,21 @@ def test_blank_eeprom_reports_error_7_then_restores_defaults(tmp_path: Path) -> 
             ser.close()
         with Turntable.open(emu.port) as t:
             assert t.settings.accel_deg_per_s2 == 200.0
+
+
+def test_connecting_while_the_table_moves_detects_alarm_3(emu: GrblEmulator) -> None:
+    # Another program left the table moving: our connect-time reset stops it mid-move.
+    ser = serial.serial_for_url(emu.port, baudrate=115200, timeout=1.0)
+    try:
+        ser.write(b"\x18")
+        ser.read_until(b"help]\r\n")
+        ser.write(b"G1 X90 F600\n")
+        assert ser.read_until(b"ok\r\n").endswith(b"ok\r\n")
+    finally:
+        ser.close()
+    with Turntable.open(emu.port) as table:
+        assert not table.position_known
+        assert "ALARM:3" in table.unlock_reason
+        assert table.status().state == "Idle"  # homing is off, so the driver unlocked with $X
+        with pytest.raises(TurntableAlarm, match="unknown"):
+            table.move_to(0.0)
