@@ -21,7 +21,9 @@ COMMANDS: tuple[str, ...] = (
     "station.cmd_doctor",
     "station.cmd_session",
     "station.cmd_capture",
+    "station.cmd_calibrate",
     "station.cmd_reprocess",
+    "station.cmd_simulate",
 )
 
 EXIT_USER_ERROR = 2

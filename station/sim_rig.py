@@ -180,7 +180,8 @@ class SimRig:
 def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0, motion_mm: float = 0.0,
               scan_motion: Mapping[int, float] | None = None, target: str | None = None,
               scanner_faults: ScannerFaults | None = None, grbl_faults: GrblFaults | None = None,
-              world: SimWorld | None = None, serial: str = "VV000001", calibration_error: float = 0.0) -> SimRig:
+              world: SimWorld | None = None, serial: str = "VV000001", calibration_error: float = 0.0,
+              tcp_address: tuple[str, int] = ("127.0.0.1", 0)) -> SimRig:
     """Start the simulated scanner and turntable.
 
     seed: virtual subject; transport: "usb" (pyusb backend, in process) or "tcp" (socket);
@@ -190,7 +191,8 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
     (each view is a scan and a quick re-scan: index 2 is the second view's first scan);
     target: "sphere" or "checkerboard" puts a calibration target on the table instead of
     a subject; calibration_error: scale of the seeded difference between the true and the
-    nominal set-up; faults: armed fault injections of the device layer, for tests.
+    nominal set-up; faults: armed fault injections of the device layer, for tests;
+    tcp_address: (host, port) the TCP scanner listens on (port 0 = any free port).
     """
     if transport not in ("usb", "tcp"):
         raise ValueError(f"transport must be 'usb' or 'tcp', got {transport!r}")
@@ -211,7 +213,7 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
             backend = EmulatedUsbBackend(device)
             uri = f"usb://1209:FACE/{serial}"
         else:
-            tcp = serve_tcp(device)
+            tcp = serve_tcp(device, *tcp_address)
             uri = tcp.uri
     except BaseException:
         grbl.stop()
