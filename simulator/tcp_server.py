@@ -1,7 +1,8 @@
 """The emulated scanner on a raw TCP socket (SCPI port 5025 convention).
 
 In-process: ``server = serve_tcp(device)``; ``server.address``, ``server.uri``, ``server.shutdown()``.
-As a process: ``python -m simulator.tcp_server --port 5025`` prints ``scanner listening on tcp://H:P``.
+As a process: ``python -m simulator.tcp_server --port 5025 [--target head|sphere|...] [--scan-time S]``
+prints ``scanner listening on tcp://H:P`` and serves until SIGINT/SIGTERM.
 Each connection gets its own SCPI parser and output queue; settings, error queue and
 frames are the device's, shared by all connections.
 """
@@ -16,7 +17,6 @@ import socketserver
 import sys
 import threading
 from types import TracebackType
-from typing import Any
 
 from simulator.scanner_device import VIVID_SCAN_TIME_S, FrameSource, ScannerDevice, ScpiSession
 
@@ -129,12 +129,12 @@ def serve_tcp(device: ScannerDevice, host: str = "127.0.0.1", port: int = 0) -> 
     return ScannerTcpServer(device, host, port)
 
 
-def _default_frames() -> FrameSource:
+def _world(target: str, seed: int) -> FrameSource:
     try:
         from simulator.world import SimWorld
     except ImportError as exc:  # the optics simulator is a separate module
         raise SystemExit(f"simulator.world is not available ({exc}); cannot make frames") from exc
-    world: Any = SimWorld()
+    world: FrameSource = SimWorld(seed, target=None if target == "head" else target)
     return world
 
 
@@ -145,8 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=5025, help="TCP port (0 = any free port)")
     parser.add_argument("--serial", default="VV000001")
     parser.add_argument("--scan-time", type=float, default=VIVID_SCAN_TIME_S, help="seconds per scan")
+    parser.add_argument("--target", choices=("head", "sphere", "checkerboard", "plane"), default="head",
+                        help="what the simulated scanner looks at (simulator.world.SimWorld)")
+    parser.add_argument("--seed", type=int, default=0, help="virtual subject seed")
     args = parser.parse_args(argv)
-    device = ScannerDevice(_default_frames(), serial=args.serial, scan_time_s=args.scan_time)
+    device = ScannerDevice(_world(args.target, args.seed), serial=args.serial, scan_time_s=args.scan_time)
     try:
         server = serve_tcp(device, args.host, args.port)
     except OSError as exc:

@@ -7,7 +7,10 @@ emulator-only tests at the end also check the decoded frames against the scene's
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,13 +23,32 @@ from pipeline.geometry import range_to_points
 from simulator.scanner_device import ScannerDevice
 from tests.scanner_scenes import TRANSPORTS, SphereWallScene, emulated_scanner
 
-CASES = [*TRANSPORTS, "hardware"]
+CASES = [*TRANSPORTS, "tcp-process", "hardware"]
+
+
+@pytest.fixture(scope="module")
+def tcp_process_uri() -> Iterator[str]:
+    """`python -m simulator.tcp_server` as its own process, looking at SimWorld's sphere target."""
+    pytest.importorskip("simulator.world")
+    proc = subprocess.Popen([sys.executable, "-m", "simulator.tcp_server", "--port", "0", "--scan-time", "0",
+                             "--target", "sphere"], stdout=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("scanner listening on tcp://"), line
+        yield line.split()[-1]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        if proc.stdout is not None:
+            proc.stdout.close()
 
 
 @pytest.fixture(params=CASES)
 def scanner(request: pytest.FixtureRequest) -> Iterator[Scanner]:
-    if request.param == "hardware":
-        uri = request.getfixturevalue("hardware_scanner")
+    if request.param in ("hardware", "tcp-process"):
+        uri = request.getfixturevalue("hardware_scanner" if request.param == "hardware" else "tcp_process_uri")
         with Scanner.open(uri, timeout_s=5.0) as sc:
             sc.reset()
             yield sc
@@ -167,3 +189,9 @@ def test_simworld_frames_arrive_bit_exact(sim_world: Any, transport: str) -> Non
     assert np.array_equal(np.isnan(mm), np.isnan(sent.range_mm))
     assert np.array_equal(mm[~np.isnan(mm)], sent.range_mm[~np.isnan(sent.range_mm)])
     assert np.array_equal(result.rgb.pixels, sent.rgb)
+
+
+@pytest.mark.parametrize("uri", ["usb://1209", "usb://1209:FACE/", "serial:///dev/ttyUSB0", "tcp://host:99999", ""])
+def test_bad_uri_is_refused(uri: str) -> None:
+    with pytest.raises(InvalidArgument, match="URI|port"):
+        Scanner.open(uri)
