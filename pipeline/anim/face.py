@@ -1,0 +1,205 @@
+"""Assembly of the physically based face: skin lattice, fitted skull, muscles, bone attachment.
+
+``build_face(vertices, faces, landmarks, config)`` is the one entry point; everything is in the model
+frame (docs/frames.md), mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.anim.face_frame import FaceFrame
+from pipeline.anim.muscles import MuscleField, build_muscles
+from pipeline.anim.skin import Skin, SkinParams, build_skin, vertex_normals, weld_vertices
+from pipeline.anim.skull import Skull, fit_skull
+from pipeline.anim.tissue_depth import depth_points, interpolate_depth
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+BOOL = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FaceConfig:
+    """Tunable parameters (sources and meaning in docs/animation.md)."""
+
+    skin: SkinParams = field(default_factory=SkinParams)
+    skull_override: dict[str, Any] = field(default_factory=dict)
+    attach_kpa_per_mm: float = 0.08     # tangential tether over bone, per hypodermal area (areolar tissue)
+    slide_kpa_per_mm: float = 0.01      # tangential tether elsewhere (deep fat, buccal pad)
+    support_kpa_per_mm: float = 1.0     # normal support of the hypodermis by deep structures
+    mobile_support_kpa_per_mm: float = 0.2   # normal support under the lips and lids
+    attach_gap_mm: float = 6.0          # hypodermal nodes within this of bone are tethered
+    volume_factor: float = 3.0          # κ / E per slab: bulk-like term of a nearly incompressible tissue
+    slit_factor: float = 0.02           # stiffness left on springs across the lip line (mouth can open)
+
+
+@dataclass
+class Face:
+    """The assembled model; node arrays follow ``skin`` numbering (3 layers × nv)."""
+
+    skin: Skin
+    skull: Skull
+    frame: FaceFrame
+    muscles: MuscleField
+    kinematic: BOOL          # (n,) nodes that follow the skull (mesh border)
+    kin_jaw: BOOL            # (n,) kinematic nodes carried by the jaw
+    attach_node: I64         # (A,) hypodermal nodes tethered to the deep structures
+    attach_k: F64            # (A,) tangential tether stiffness, mN/mm
+    attach_kn: F64           # (A,) normal tether stiffness, mN/mm
+    attach_normal: F64       # (A, 3) outward normal at rest
+    attach_jaw: BOOL         # (A,) tethered to the mandible
+    over_bone: BOOL          # (A,) held to the skull (else sliding on deep tissue)
+    k0: F64                  # (S,) spring stiffness after the lip slit (mN)
+    landmark_names: tuple[str, ...]
+    landmark_tri: I64        # (L,) triangle of ``skin.surface_faces``
+    landmark_bary: F64       # (L, 3)
+    volume_kpa: F64          # (3,) κ of the slab whose inner node layer is the index (1 cutis, 2 subcutis)
+    skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
+
+    @property
+    def n(self) -> int:
+        return 3 * self.skin.nv
+
+    def landmark_positions(self, x: F64) -> F64:
+        """Landmarks (L, 3) mm on the epidermis of node positions ``x``."""
+        tri = self.skin.surface_faces[self.landmark_tri]
+        return np.einsum("lk,lkj->lj", self.landmark_bary, x[tri])
+
+    def kinematic_targets(self, jaw_deg: float) -> F64:
+        """Positions (n, 3) of the kinematic nodes (others: rest) with the jaw at ``jaw_deg``."""
+        x = self.skin.rest.copy()
+        if self.kin_jaw.any():
+            x[self.kin_jaw] = self.skull.jaw_transform(x[self.kin_jaw], jaw_deg)
+        return x
+
+    def attach_targets(self, jaw_deg: float) -> tuple[F64, F64]:
+        """Tether anchor points (A, 3) mm and their normals (A, 3) with the jaw at ``jaw_deg``."""
+        t = self.skin.rest[self.attach_node].copy()
+        n = self.attach_normal.copy()
+        j = self.attach_jaw
+        if j.any():
+            tip = self.skull.jaw_transform(t[j] + n[j], jaw_deg)
+            t[j] = self.skull.jaw_transform(t[j], jaw_deg)
+            n[j] = tip - t[j]
+            n[j] /= np.linalg.norm(n[j], axis=1)[:, None]
+        return t, n
+
+
+def _jaw_side(skull: Skull, p: F64) -> BOOL:
+    """True where the nearest bone (in ellipsoid value) is part of the mandible."""
+    q, _ = skull._local(p)
+    fixed = np.full(len(p), np.inf)
+    jaw = np.full(len(p), np.inf)
+    for c, a, is_jaw in zip(skull.centres, skull.axes, skull.jaw_part, strict=True):
+        v = (((q - c) / a) ** 2).sum(1)
+        if is_jaw:
+            jaw = np.minimum(jaw, v)
+        else:
+            fixed = np.minimum(fixed, v)
+    return jaw < fixed
+
+
+def _lip_side(local: F64, lm_local: dict[str, F64]) -> tuple[BOOL, BOOL]:
+    """(in mouth width, above the lip line) per face-local point; the line runs corner–stomion–corner."""
+    rc, lc = lm_local["right_mouth_corner"], lm_local["left_mouth_corner"]
+    st = 0.5 * (lm_local["upper_lip_mid"] + lm_local["lower_lip_mid"])
+    x = local[:, 0]
+    y_line = np.where(x < st[0], rc[1] + (x - rc[0]) / (st[0] - rc[0]) * (st[1] - rc[1]),
+                      st[1] + (x - st[0]) / (lc[0] - st[0]) * (lc[1] - st[1]))
+    inside = (x > rc[0] + 1.0) & (x < lc[0] - 1.0) & (np.abs(local[:, 1] - y_line) < 15.0)
+    return inside, local[:, 1] > y_line
+
+
+def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
+               config: FaceConfig | None = None) -> Face:
+    """Build the physically based face from a surface mesh (model mm) and its landmarks."""
+    cfg = config or FaceConfig()
+    lm = {k: np.asarray(v, dtype=np.float64) for k, v in landmarks.items()}
+    frame = FaceFrame.from_landmarks(lm)
+    skull = fit_skull(lm, cfg.skull_override)
+    pts, deps = depth_points(lm, frame)
+    wv, weld = weld_vertices(vertices)
+    wf = weld[np.asarray(faces, dtype=np.int64)]
+    wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
+    n_w, _ = vertex_normals(wv, wf)
+    table = interpolate_depth(wv, pts, deps)
+    shrink = skull.fit_under(wv, n_w, table)
+    bone = skull.bone_depth(wv, n_w, max_mm=float(table.max()) + cfg.attach_gap_mm)
+    depth = np.minimum(table, np.where(np.isfinite(bone), bone - 0.5, np.inf))
+
+    def depth_fn(v: F64, n: F64) -> F64:
+        return depth
+
+    skin = build_skin(wv, wf, depth_fn, cfg.skin)
+    skin.weld = weld
+    nv = skin.nv
+    local = frame.to_local(wv)
+    lm_local = {k: frame.to_local(p) for k, p in lm.items()}
+
+    # Mobile zones (lips, lids) are never tethered; elsewhere hypodermis within the gap of bone is.
+    mouth_c = 0.25 * (lm_local["right_mouth_corner"] + lm_local["left_mouth_corner"]
+                      + lm_local["upper_lip_mid"] + lm_local["lower_lip_mid"])
+    mw = 0.5 * (lm_local["left_mouth_corner"][0] - lm_local["right_mouth_corner"][0])
+    rel = local - mouth_c
+    in_mouth = (rel[:, 0] / (1.25 * mw)) ** 2 + (rel[:, 1] / (0.75 * mw)) ** 2 < 1.0
+    in_lids = np.zeros(nv, dtype=bool)
+    for side in ("right", "left"):
+        e = (lm_local[f"{side}_eye_outer"] + lm_local[f"{side}_eye_inner"]) / 2
+        ew = 0.5 * abs(lm_local[f"{side}_eye_outer"][0] - lm_local[f"{side}_eye_inner"][0])
+        in_lids |= ((local[:, 0] - e[0]) / (1.1 * ew)) ** 2 + ((local[:, 1] - e[1]) / (0.6 * ew)) ** 2 < 1.0
+    over_bone = np.isfinite(bone) & (bone <= skin.depth + cfg.attach_gap_mm)
+    mobile = in_mouth | in_lids
+    held = over_bone & ~mobile
+    tv = np.nonzero(~skin.boundary)[0]
+    attach_node = tv + 2 * nv
+    area = skin.vertex_area[tv]
+    attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
+    attach_kn = np.where(mobile[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
+    attach_kn = np.maximum(attach_kn, attach_k)
+    attach_jaw = _jaw_side(skull, skin.rest[attach_node]) | (in_mouth[tv] & (local[tv, 1] < mouth_c[1]))
+
+    # Border nodes follow the bone (the jaw below the mouth line).
+    kinematic = np.tile(skin.boundary, 3)
+    below_mouth = local[:, 1] < mouth_c[1]
+    kin_jaw = kinematic & np.tile(below_mouth, 3) & _jaw_side(skull, skin.rest)
+
+    # Lip line: springs joining the upper and the lower lip are nearly cut so the mouth can open.
+    in_w, above = _lip_side(local, lm_local)
+    vi, vj = skin.springs[:, 0] % nv, skin.springs[:, 1] % nv
+    across = in_w[vi] & in_w[vj] & (above[vi] != above[vj])
+    k0 = np.where(across, skin.k0 * cfg.slit_factor, skin.k0)
+
+    muscles = build_muscles(lm, frame, wv, n_w, nv)
+    names = tuple(sorted(lm))
+    tri, bary = surface_barycentric(wv, skin.surface_faces, np.array([lm[k] for k in names]))
+    return Face(skin, skull, frame, muscles, kinematic, kin_jaw, attach_node, attach_k, attach_kn,
+                skin.normals[tv], attach_jaw, held[tv], k0,
+                names, tri, bary,
+                np.array([0.0, cfg.volume_factor * cfg.skin.e_cutis_kpa,
+                          cfg.volume_factor * cfg.skin.e_subcutis_kpa]), shrink)
+
+
+def surface_barycentric(v: F64, f: I64, q: F64) -> tuple[I64, F64]:
+    """Triangle (L,) and barycentric coordinates (L, 3) of the surface point nearest each q (L, 3)."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    e0, e1 = b - a, c - a
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-12)
+    tris, barys = [], []
+    for p in q:
+        r = p - a
+        d20, d21 = (r * e0).sum(1), (r * e1).sum(1)
+        w1 = (d11 * d20 - d01 * d21) / den
+        w2 = (d00 * d21 - d01 * d20) / den
+        bc = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0.0, 1.0)
+        bc /= bc.sum(1, keepdims=True)
+        pts = bc[:, :1] * a + bc[:, 1:2] * b + bc[:, 2:] * c
+        k = int(np.argmin(((pts - p) ** 2).sum(1)))
+        tris.append(k)
+        barys.append(bc[k])
+    return np.array(tris, dtype=np.int64), np.array(barys)

@@ -1,0 +1,102 @@
+"""Face meshes for the animation tests, cut from the simulator's parametric head.
+
+The reconstruction hands the animation an open face mesh (front of the head only), so the tests
+cut the same from ``simulator.head``: triangles in front of the ear canals and above the neck.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simulator.head import build_head, sample_identity, symmetric
+
+F64 = NDArray[np.float64]
+
+
+def crop_face(vertices: F64, faces: NDArray[np.integer], landmarks: dict[str, F64]
+              ) -> tuple[F64, NDArray[np.int64], NDArray[np.int64]]:
+    """Front of the head: triangles whose vertices lie in front of the tragi and between menton and
+    the hairline. Returns compacted vertices, faces and the kept input-vertex indices."""
+    trag_z = 0.5 * (landmarks["left_tragus"][2] + landmarks["right_tragus"][2])
+    y_lo = landmarks["menton"][1] - 12.0
+    y_hi = landmarks["glabella"][1] + 70.0
+    ok = (vertices[:, 2] > trag_z + 15.0) & (vertices[:, 1] > y_lo) & (vertices[:, 1] < y_hi)
+    f = np.asarray(faces, dtype=np.int64)
+    f = f[ok[f].all(1)]
+    keep = np.unique(f)
+    remap = -np.ones(len(vertices), dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    return vertices[keep], remap[f], keep
+
+
+@lru_cache(maxsize=4)
+def face_mesh(seed: int = 3, mirror: bool = False) -> tuple[F64, NDArray[np.int64], dict[str, F64], NDArray[np.int64]]:
+    """(vertices, faces, landmarks, mirror_index) of a cropped simulator face (head frame mm).
+
+    ``mirror_index`` maps each kept vertex to its mirror (exact only for ``mirror=True``)."""
+    ident = sample_identity(seed)
+    head = build_head(symmetric(ident) if mirror else ident)
+    v, f, keep = crop_face(head.vertices, head.faces, head.landmarks)
+    remap = -np.ones(len(head.vertices), dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    mi = remap[head.mirror_index[keep]]
+    return v, f, dict(head.landmarks), mi
+
+
+def test_cropped_face_is_open_and_holds_the_landmarks() -> None:
+    v, f, lm, mi = face_mesh(mirror=True)
+    assert 3000 < len(f) < 30000
+    assert (mi >= 0).all()
+    assert np.allclose(v[mi] * [-1, 1, 1], v, atol=1e-6)
+    d = np.linalg.norm(v[None, :, :] - lm["nose_tip"][None, None, :], axis=2).min()
+    assert d < 5.0
+
+
+def decimate(v: F64, f: NDArray[np.int64], target: int) -> tuple[F64, NDArray[np.int64]]:
+    """Quadric decimation to about ``target`` triangles, open borders kept (pyfqmr)."""
+    import pyfqmr
+
+    s = pyfqmr.Simplify()
+    s.setMesh(v, f.astype(np.int32))
+    s.simplify_mesh(target_count=target, aggressiveness=5.0, preserve_border=True, verbose=False)
+    vv, ff, _ = s.getMesh()
+    return np.asarray(vv, dtype=np.float64), np.asarray(ff, dtype=np.int64)
+
+
+def symmetric_decimate(v: F64, f: NDArray[np.int64], target: int
+                       ) -> tuple[F64, NDArray[np.int64], NDArray[np.int64]]:
+    """Decimate the left half (x ≥ 0, midline kept as border) and mirror it: an exactly symmetric
+    mesh of about ``target`` triangles and its vertex mirror map."""
+    left = f[(v[f][:, :, 0] >= -1e-9).all(1)]
+    keep = np.unique(left)
+    remap = -np.ones(len(v), dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    hv, hf = decimate(v[keep], remap[left], target // 2)
+    mid = np.abs(hv[:, 0]) < 1e-6
+    hv[mid, 0] = 0.0
+    n = len(hv)
+    mv = hv * [-1.0, 1.0, 1.0]
+    # mirrored vertices: midline ones are shared
+    idx = np.where(mid, np.arange(n), n + np.cumsum(~mid) - 1)
+    allv = np.concatenate([hv, mv[~mid]])
+    mf = idx[hf][:, [0, 2, 1]]                   # mirroring flips the winding
+    faces = np.concatenate([hf, mf])
+    mirror = np.empty(len(allv), dtype=np.int64)
+    mirror[np.arange(n)] = idx
+    mirror[idx] = np.arange(n)
+    return allv, faces, mirror
+
+
+@lru_cache(maxsize=4)
+def small_face(mirror: bool = True, target: int = 4000) -> tuple[F64, NDArray[np.int64], dict[str, F64],
+                                                                 NDArray[np.int64]]:
+    """A decimated (symmetric when ``mirror``) face of about ``target`` triangles for quick tests."""
+    v, f, lm, _ = face_mesh(mirror=mirror)
+    if mirror:
+        sv, sf, mi = symmetric_decimate(v, f, target)
+        return sv, sf, lm, mi
+    dv, df = decimate(v, f, target)
+    return dv, df, lm, np.arange(len(dv))
