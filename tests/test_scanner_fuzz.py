@@ -161,14 +161,20 @@ def hostile() -> tuple[Scanner, HostileBackend]:
     return Scanner.open("usb://1209:FACE", backend=backend, timeout_s=0.2, attempts=1), backend
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.one_of(st.binary(max_size=64),
-                 st.builds(lambda btag, size, attrs, body: bytes((2, btag, btag ^ 0xFF, 0)) + struct.pack("<I", size)
-                           + bytes((attrs, 0, 0, 0)) + body,
-                           st.integers(0, 255), st.sampled_from([0, 1, 5, 4096, 0x7FFFFFFF, 0xFFFFFFFF]),
-                           st.integers(0, 3), st.binary(max_size=32))))
-def test_usbtmc_link_reader(hostile: tuple[Scanner, HostileBackend], transfer: bytes) -> None:
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.one_of(st.binary(max_size=64), st.tuples(
+    st.booleans(), st.integers(0, 255), st.integers(0, 255),
+    st.sampled_from([0, 1, 5, 40, 4096, 0x3FFFFF, 0x7FFFFFFF, 0xFFFFFFFF]), st.integers(0, 3),
+    st.binary(max_size=48))))
+def test_usbtmc_link_reader(hostile: tuple[Scanner, HostileBackend],
+                            transfer: bytes | tuple[bool, int, int, int, int, bytes]) -> None:
     sc, backend = hostile
+    if isinstance(transfer, tuple):  # a DEV_DEP_MSG_IN header, often with the bTag the link expects
+        right_tag, btag, msg_id, size, attrs, body = transfer
+        if right_tag:
+            btag = usbtmc.next_btag(usbtmc.next_btag(sc._link._btag))  # type: ignore[attr-defined]
+            msg_id = 2
+        transfer = bytes((msg_id, btag, btag ^ 0xFF, 0)) + struct.pack("<I", size) + bytes((attrs, 0, 0, 0)) + body
     backend.hostile = [transfer]
     tracemalloc.start()
     only_device_errors(sc.identify)
