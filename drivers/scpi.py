@@ -58,6 +58,8 @@ def decode_text(reply: bytes | bytearray | memoryview) -> str:
     raw = bytes(reply)
     if raw.endswith(b"\n"):
         raw = raw[:-1]
+    if raw.endswith(b"\r"):  # some devices end replies with CR LF
+        raw = raw[:-1]
     try:
         text = raw.decode("ascii")
     except UnicodeDecodeError as exc:

@@ -135,8 +135,15 @@ class UsbtmcLink:
             serial_text = serial or dev.serial_number or ""
         except usb.core.USBError as exc:
             raise _open_error(exc, ident) from exc
+        except ValueError as exc:  # pyusb: no LANGIDs readable, typically a permission problem
+            raise DevicePermissionDenied(f"scanner {ident}: cannot read its string descriptors ({exc}); "
+                                         f"{UDEV_HINT}") from exc
         link = cls(dev, intf, f"usb://{vid:04X}:{pid:04X}" + (f"/{serial_text}" if serial_text else ""))
-        link.clear(timeout_s)
+        try:
+            link.clear(timeout_s)
+        except BaseException:
+            link.close()
+            raise
         return link
 
     # ---- Link API ---------------------------------------------------------------------

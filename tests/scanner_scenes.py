@@ -45,7 +45,6 @@ class SphereWallScene:
         self.radius = radius_mm
         self.wall = wall_mm
         self.dark_x = dark_x_mm
-        self.calls = 0
         self._cache: dict[tuple[float, ...], SceneCapture] = {}
 
     def intrinsics(self, settings: Mapping[str, float]) -> Intrinsics:
@@ -63,7 +62,6 @@ class SphereWallScene:
         return np.where(on_sphere, t_sphere, self.wall), on_sphere
 
     def capture(self, settings: Mapping[str, float]) -> SceneCapture:
-        self.calls += 1
         key = tuple(float(settings[k]) for k in sorted(settings))
         if key not in self._cache:
             self._cache[key] = self._render(settings)
