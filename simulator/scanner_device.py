@@ -81,7 +81,7 @@ class FrameSource(Protocol):
 class Faults:
     """Faults armed per test. Counters count down as each fault fires.
 
-    USB-only: short_transfer, drop_transfer, stall_in, stall_out, deny_open.
+    USB-only: short_transfer, drop_transfer, stall_in, stall_out, out_timeout, deny_open.
     Both transports: no_reply, corrupt_crc, busy (busy_for), disconnect_mid_frame.
     """
 
@@ -89,6 +89,7 @@ class Faults:
     drop_transfer: int = 0  # next N Bulk-OUT messages are acknowledged but lost
     stall_in: int = 0  # next N Bulk-IN reads STALL (pipe error) and halt the endpoint
     stall_out: int = 0  # next N Bulk-OUT writes STALL and halt the endpoint
+    out_timeout: int = 0  # next N Bulk-OUT messages stop after their header: the rest is NAKed
     no_reply: int = 0  # next N query messages produce no response (host times out)
     corrupt_crc: int = 0  # next N frame blocks get one payload byte flipped after the CRC
     disconnect_mid_frame: bool = False  # the device vanishes half-way through the next frame block

@@ -88,7 +88,7 @@ class UsbtmcFunction:
 
     # ---- bulk -----------------------------------------------------------------------
 
-    def bulk_out(self, data: memoryview) -> int:
+    def bulk_out(self, data: memoryview, timeout_ms: int) -> int:
         with self._lock:
             self._alive()
             if EP_OUT in self.halted or self.device.faults.take("stall_out"):
@@ -103,6 +103,16 @@ class UsbtmcFunction:
                 self.halted.add(EP_OUT)  # USBTMC: a bad header halts Bulk-OUT
                 raise _usb_error(errno.EPIPE, "Pipe error") from None
             self._last_out_btag = head.btag
+            if head.msg_id == usbtmc.MsgId.DEV_DEP_MSG_OUT and self.device.faults.take("out_timeout"):
+                # the device took the header, then its FIFO stayed full until the host gave up
+                self._out_partial += b"\0"
+                self._nbytes_rxd = 0
+                self._lock.release()
+                try:
+                    time.sleep(timeout_ms / 1000)
+                finally:
+                    self._lock.acquire()
+                raise _usb_error(errno.ETIMEDOUT, "Operation timed out")
             if head.msg_id == usbtmc.MsgId.DEV_DEP_MSG_OUT:
                 payload = bytes(data[usbtmc.HEADER_SIZE:usbtmc.HEADER_SIZE + head.transfer_size])
                 self._nbytes_rxd = len(payload)
@@ -365,7 +375,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         self._check_claimed(dev_handle, intf)
         if ep != EP_OUT:
             raise _usb_error(errno.EIO, f"no bulk-OUT endpoint {ep:#04x}")
-        return self.function.bulk_out(memoryview(data).cast("B"))
+        return self.function.bulk_out(memoryview(data).cast("B"), timeout if timeout > 0 else 3_600_000)
 
     def bulk_read(self, dev_handle: _Handle, ep: int, intf: int, buff: array.array[int], timeout: int) -> int:
         self._check_claimed(dev_handle, intf)

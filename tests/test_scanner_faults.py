@@ -106,6 +106,22 @@ def test_stalled_endpoint_recovers(fault: str) -> None:
         assert_is_scene(sc.scan(), scene)
 
 
+def test_usb_write_timeout_aborts_bulk_out_and_recovers() -> None:
+    device, faults, _ = make()
+    with usb_scanner(device) as (sc, backend):
+        faults.out_timeout = 1
+        backend.function.class_requests.clear()
+        assert sc.identify().serial == device.serial  # the query is retried after the abort
+        seen = backend.function.class_requests
+        assert seen[:3] == [Request.INITIATE_ABORT_BULK_OUT, Request.CHECK_ABORT_BULK_OUT_STATUS,
+                            Request.INITIATE_CLEAR]
+        faults.out_timeout = 100
+        with pytest.raises(DeviceTimeout, match="did not accept a command"):
+            sc.identify()
+        faults.out_timeout = 0
+        assert sc.identify().serial == device.serial
+
+
 def test_usb_timeout_runs_abort_and_clear_and_link_stays_usable() -> None:
     device, faults, _ = make()
     with usb_scanner(device) as (sc, backend):
