@@ -37,7 +37,7 @@ ANCESTRIES = ("european", "african", "east_asian", "south_asian")
 # Star centre of the base surface (head frame, mm); inside every base solid.
 CENTRE = np.array([0.0, -15.0, 15.0])
 N_AZIMUTH = 140       # columns around the head (even: the front midline is a vertex column)
-N_ELEVATION = 76      # rings from chin-neck to crown (poles added separately)
+N_ELEVATION = 80      # rings from chin-neck to crown (poles added separately)
 ELEVATION_LIMIT_DEG = 86.0
 TEXTURE_SIZE = (768, 1024)   # (rows, columns) of the albedo texture
 
@@ -264,11 +264,15 @@ def _azimuths() -> F64:
     return 0.5 * (a - a[::-1])        # exact odd symmetry
 
 
-def _elevations() -> F64:
+def _elevations(wrinkle_y: float) -> F64:
+    """Ring elevations (rad): dense over the face, and over the forehead wrinkle band (always, so
+    heads with and without the wrinkle share one grid)."""
     lim = np.radians(ELEVATION_LIMIT_DEG)
     g = np.linspace(-lim, lim, 4001)
+    bw = np.arctan2(wrinkle_y - CENTRE[1], 85.0 - CENTRE[2])
     dens = (0.3 + np.exp(-0.5 * ((g - np.radians(-8)) / np.radians(33)) ** 2)
-            + 0.6 * np.exp(-0.5 * ((g - np.radians(-12)) / np.radians(12)) ** 2))
+            + 0.6 * np.exp(-0.5 * ((g - np.radians(-12)) / np.radians(12)) ** 2)
+            + 1.5 * np.exp(-0.5 * ((g - bw) / np.radians(3.0)) ** 2))
     return _warp(N_ELEVATION, -lim, lim, dens, g)
 
 
@@ -390,7 +394,7 @@ def front_displacement(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) ->
     # Lips, philtrum and the mouth slit with its corner pits.
     mh = lay.mouth_half
     lip_taper = np.clip(1.0 - (ax / (mh + 1.0)) ** 2, 0.0, 1.0) ** 0.6
-    dz += 2.0 * _gauss(x, y, 0, lay.mouth_y + 6, mh * 0.9, 9)          # mouth protrusion
+    dz += 4.0 * _gauss(x, y, 0, lay.mouth_y + 3, mh * 0.9, 8)          # mouth protrusion
     dz += p.upper_lip * 0.8 * lip_taper * np.exp(-0.5 * ((y - (lay.mouth_y + 2.5)) / 2.8) ** 2)
     dz += p.lower_lip * 0.8 * lip_taper * np.exp(-0.5 * ((y - (lay.mouth_y - 3.5)) / 3.2) ** 2)
     slit = np.clip(1.0 - (ax / (mh + 0.5)) ** 4, 0.0, 1.0) * np.exp(-0.5 * ((y - lay.mouth_y) / 0.9) ** 2)
@@ -402,7 +406,7 @@ def front_displacement(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) ->
     dz += p.chin * _gauss(x, y, 0, lay.chin_y + 2.0, 15.0, 10.0)
     # Forehead wrinkle (for the "fine detail survives merging" test).
     if p.wrinkle_depth_mm > 0:
-        dz -= p.wrinkle_depth_mm * np.exp(-0.5 * ((y - lay.wrinkle_y) / 1.6) ** 2) * _sigmoid((40 - ax) / 4)
+        dz -= p.wrinkle_depth_mm * np.exp(-0.5 * ((y - lay.wrinkle_y) / 2.5) ** 2) * _sigmoid((40 - ax) / 4)
     z = zb + dz
     # Eyes: eyeball spheres with lids of finite thickness, inside the sockets.
     R = 12.0
@@ -414,15 +418,15 @@ def front_displacement(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) ->
         fis = eye_fissure(x, y, lay, side)
         lid = (1.6 * p.lid_fold) * (1.0 - _sigmoid(fis / 0.45))
         z = _smax(z, ball + lid, 1.0)
-    # Nose: bridge ridge, tip, alae; a small smooth-max radius leaves the crease beside the nose.
-    z = _smax(z, _nose(x, y, zb, p, lay), 1.2)
+    # Nose: bridge, dorsum, tip and alae raised over the surface built so far.
+    z = _nose(x, y, z, p, lay)
     return z, slit
 
 
-def _nose(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) -> F64:
-    """Absolute z of the nose (bridge, dorsum, tip, columella, alae); ≤ zb away from it."""
+def _nose(x: F64, y: F64, z: F64, p: Identity, lay: FaceLayout) -> F64:
+    """Raise the nose (bridge, dorsum, tip, columella, alae) over the surface z; unchanged elsewhere."""
     tip_y, sn_y, n_y = lay.nose_tip_y, lay.subnasale_y, lay.nasion_y
-    z_sn = float(base_front_z(np.array(0.0), np.array(sn_y), p)) + 3.0
+    z_sn = float(base_front_z(np.array(0.0), np.array(sn_y), p)) + 1.0
     z_tip = z_sn + p.nose_protrusion
     z_n = float(base_front_z(np.array(0.0), np.array(n_y), p)) + 1.0 + 2.5 * p.nose_bridge
     # Midline profile: nasion → tip (straight, slight hump), then under the tip back to subnasale.
@@ -431,20 +435,20 @@ def _nose(x: F64, y: F64, zb: F64, p: Identity, lay: FaceLayout) -> F64:
     below = np.clip((tip_y - y) / (tip_y - sn_y), 0.0, 1.0)
     ridge = np.where(y < tip_y, z_tip - (z_tip - z_sn) * below ** 1.5, ridge)
     ridge = np.where(y > n_y, z_n - 0.05 * (y - n_y) ** 2, ridge)
-    height = np.maximum(ridge - zb, 0.0) * _sigmoid((y - sn_y + 0.5) / 0.9)
+    height = np.maximum(ridge - z, 0.0) * _sigmoid((y - sn_y + 0.5) / 0.9)
     # Cross-section: smooth (C1) bump whose half-width grows towards the tip.
     hw = 7.0 + (lay.alar_x - 8.0) * np.clip((n_y - y) / (n_y - sn_y), 0.0, 1.0) ** 1.8
-    u2 = (x / hw) ** 2
-    body = zb + height * np.clip(1.0 - u2, 0.0, 1.0) ** 1.5
+    body = z + height * np.clip(1.0 - (x / hw) ** 2, 0.0, 1.0) ** 1.5
     # Alae: wings either side of the lower nose, with a groove where they meet the cheek.
     ala_cx, ala_cy, ala_r = lay.alar_x - 5.5, sn_y + 5.0, 6.5
-    alae = np.zeros_like(zb)
-    groove = np.zeros_like(zb)
+    alae = np.zeros_like(z)
+    groove = np.zeros_like(z)
     for sx in (-1.0, 1.0):
         q = ((x - sx * ala_cx) / ala_r) ** 2 + ((y - ala_cy) / (ala_r * 0.8)) ** 2
         alae = np.maximum(alae, 9.0 * np.clip(1.0 - q, 0.0, 1.0) ** 1.5)
         groove += 1.8 * np.exp(-0.5 * ((np.sqrt(q) - 1.08) / 0.12) ** 2) * (y < ala_cy + 4)
-    return _smax(body, zb + alae, 1.5) - groove
+    wings = np.where(alae > 0, z + alae, -1e3)
+    return _smax(body, wings, 1.5) - groove
 
 
 def nostril_weights(v: F64, p: Identity, lay: FaceLayout) -> F64:
@@ -486,7 +490,7 @@ def _nostrils(v: F64, p: Identity, lay: FaceLayout) -> F64:
 
 
 def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32], NDArray[np.float32], F64]:
-    alpha, beta = _azimuths(), _elevations()
+    alpha, beta = _azimuths(), _elevations(lay.wrinkle_y)
     A, B = np.meshgrid(alpha, beta)
     pts = base_points(A, B, p)
     zb = pts[..., 2]

@@ -121,7 +121,8 @@ def write_simulated_session(root: Path | str, *, seed: int,
                      optics=OpticsConfig(noise_sigma_mm=noise_sigma_mm, spikes=spikes))
     s = {**DEFAULT_SETTINGS, **{k: float(v) for k, v in (settings or {}).items()}}
     cal = world.calibration(nominal=nominal_calibration, fov_deg=s["fov_deg"])
-    devices = {"scanner": f"SIMULATED,VIVID-class,SIM{seed:06d},1.0", "turntable": "Grbl 1.1h ['$' for help] (simulated)"}
+    devices = {"scanner": f"SIMULATED,VIVID-class,SIM{seed:06d},1.0",
+               "turntable": "Grbl 1.1h ['$' for help] (simulated)"}
     view_truth: dict[str, ViewTruth] = {}
     try:
         with SessionWriter.create(root, subject_id or f"sim-{seed}", devices, cal, _software_version(),
@@ -193,7 +194,8 @@ def load_truth(session: Session | Path | str) -> SessionTruth:
         for vid, m in meta["views"].items():
             views[vid] = ViewTruth(
                 view_id=vid, table_angle_deg=float(m["table_angle_deg"]), K_range=Intrinsics.from_dict(m["K_range"]),
-                T_scanner_from_head=z[f"{vid}/T_scanner_from_head"], T_scanner_from_model=z[f"{vid}/T_scanner_from_model"],
+                T_scanner_from_head=z[f"{vid}/T_scanner_from_head"],
+                T_scanner_from_model=z[f"{vid}/T_scanner_from_model"],
                 T_model_from_head=z[f"{vid}/T_model_from_head"],
                 landmarks_px={k: (float(p[0]), float(p[1])) for k, p in m["landmarks_px"].items()},
                 landmark_visible={k: bool(b) for k, b in m["landmark_visible"].items()},
