@@ -199,10 +199,8 @@ class CaptureSession:
 
     # -- steps
     def _open_session_dir(self) -> None:
+        check_session_dir(self.root, self.resume)
         if self.resume:
-            if not (self.root / MANIFEST).is_file():
-                raise StationError(f"{self.root} holds no session to resume (it was stopped before the first "
-                                   f"write); start it again with: station capture --out {self.root}")
             session = read_session(self.root, verify=True)
             self._plan = [ViewPlan(n, a) for n, a in session.plan]
             for v in session.accepted_views():
@@ -210,9 +208,6 @@ class CaptureSession:
             self.calibration = session.calibration
             self._recorded_devices = dict(session.manifest["devices"])
         else:
-            if (self.root / MANIFEST).exists():
-                raise StationError(f"{self.root} already holds a session; continue it with "
-                                   f"station capture --resume {self.root}, or choose another --out folder")
             if self.calibration is None:
                 raise StationError("no calibration: run station calibrate first and name the file in the "
                                    "config (calibration_file), or use --simulate")
@@ -471,6 +466,16 @@ class CaptureSession:
             self.scanner.configure(**self.cfg.scan_settings)
         else:
             self._tt.reconnect()
+
+
+def check_session_dir(root: Path, resume: bool) -> None:
+    """Refuse a new session over an old one, and a resume where no session was ever written."""
+    if resume and not (root / MANIFEST).is_file():
+        raise StationError(f"{root} holds no session to resume (it was stopped before the first "
+                           f"write); start it again with: station capture --out {root}")
+    if not resume and (root / MANIFEST).exists():
+        raise StationError(f"{root} already holds a session; continue it with "
+                           f"station capture --resume {root}, or choose another --out folder")
 
 
 def _idn_identity(idn: str) -> tuple[str, ...]:

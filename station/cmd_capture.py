@@ -10,7 +10,7 @@ from typing import Any
 
 from pipeline.errors import SessionFormatError
 from pipeline.session_format import Calibration
-from station.capture import CaptureResult, CaptureSession, DeviceOpeners
+from station.capture import CaptureResult, CaptureSession, DeviceOpeners, check_session_dir
 from station.config import StationConfig, load_config
 from station.errors import StationError
 from station.progress import OperatorUI
@@ -51,6 +51,7 @@ def run_capture(cfg: StationConfig, out_dir: Path, *, simulate: bool = False, re
     Raises StationError (with a resume hint) when the session cannot finish.
     """
     ui = ui or OperatorUI(interactive=interactive)
+    check_session_dir(Path(out_dir), resume)  # before any device starts
     calibration = None
     if cfg.calibration_file:
         calibration = load_calibration(cfg.calibration_file)

@@ -10,17 +10,20 @@ emulators and tells the drivers where they are.
 from __future__ import annotations
 
 import hashlib
+import os
+import pickle
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.session_format import Calibration
+from pipeline.session_format import Calibration, write_atomic
 from simulator.grbl_emulator import Faults as GrblFaults
 from simulator.grbl_emulator import GrblEmulator
 from simulator.scanner_device import VIVID_SCAN_TIME_S, ScannerDevice
@@ -31,10 +34,43 @@ from station.capture import DeviceOpeners
 from station.config import StationConfig
 
 if TYPE_CHECKING:
+    from simulator.head import HeadModel
     from simulator.world import SimWorld
 
 TRUTH_KEEP = 64
+# A folder where virtual heads are kept between runs (building one takes a second or more).
+CACHE_ENV = "FACESCAN_SIM_CACHE"
 SPHERE_CENTRE_MODEL_MM = (0.0, 0.0, 90.0)
+
+
+def virtual_head(seed: int) -> HeadModel | None:
+    """The virtual subject of ``seed`` from the cache folder named by $FACESCAN_SIM_CACHE, if set.
+
+    The key hashes the seed and the source of the head and albedo builders, so a changed
+    simulator never reuses a stale head. Returns None when no cache folder is set.
+    """
+    folder = os.environ.get(CACHE_ENV)
+    if not folder:
+        return None
+    import simulator.albedo
+    import simulator.head
+    from simulator.head import build_head, sample_identity
+
+    h = hashlib.sha256(str(seed).encode())
+    for mod in (simulator.head, simulator.albedo):
+        h.update(Path(str(mod.__file__)).read_bytes())
+    path = Path(folder) / f"head-{h.hexdigest()[:20]}.pkl"
+    if path.is_file():
+        try:
+            head = pickle.loads(path.read_bytes())
+            if isinstance(head, simulator.head.HeadModel):
+                return head
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+            pass  # a damaged cache entry is rebuilt
+    head = build_head(sample_identity(seed))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, pickle.dumps(head, protocol=pickle.HIGHEST_PROTOCOL))
+    return head
 
 
 class _RecordingSource:
@@ -199,7 +235,9 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
     if world is None:
         from simulator.world import SimWorld
 
-        world = SimWorld(seed=seed, target=target, motion_mm=motion_mm, calibration_error=calibration_error)
+        head = virtual_head(seed) if target is None else None
+        world = SimWorld(seed=seed, target=target, head=head, motion_mm=motion_mm,
+                         calibration_error=calibration_error)
     w = world
     source = _RecordingSource(w, scan_motion)
     device = ScannerDevice(source, serial=serial, scan_time_s=VIVID_SCAN_TIME_S / time_scale,
