@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import libusb_package
 import serial.tools.list_ports
@@ -31,12 +32,16 @@ def usb_backend_info() -> UsbBackendInfo:
     return UsbBackendInfo(str(path) if path else "system libusb-1.0", type(backend).__module__)
 
 
-def matching_usb_devices() -> list[str]:
-    """USB devices with the scanner's VID:PID, as 'bus B address A serial S' strings."""
-    try:
-        backend = default_backend()
-    except DeviceError:
-        return []
+def matching_usb_devices(backend: Any = None) -> list[str]:
+    """USB devices with the scanner's VID:PID, as 'bus B address A serial S' strings.
+
+    backend: any pyusb backend; libusb-package's libusb-1.0 by default.
+    """
+    if backend is None:
+        try:
+            backend = default_backend()
+        except DeviceError:
+            return []
     out = []
     for dev in usb.core.find(find_all=True, idVendor=SCANNER_VID, idProduct=SCANNER_PID, backend=backend) or []:
         try:

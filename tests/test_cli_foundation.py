@@ -58,3 +58,13 @@ def test_doctor_json_reports_each_check(tmp_path: Path) -> None:
     assert "llvmpipe" in egl["detail"] or "OpenGL" in egl["detail"]
     assert all(c["ok"] or c["fix"] for c in report["checks"]), "every failure needs a fix line"
     assert r.returncode == (0 if report["ok"] else 1)
+
+
+def test_doctor_lists_a_matching_scanner_through_a_pyusb_backend() -> None:
+    from drivers.environment import matching_usb_devices
+    from simulator.scanner_device import ScannerDevice
+    from simulator.usb_backend import EmulatedUsbBackend
+    from tests.scanner_scenes import SphereWallScene
+
+    found = matching_usb_devices(EmulatedUsbBackend(ScannerDevice(SphereWallScene(), serial="VV123456")))
+    assert len(found) == 1 and "serial VV123456" in found[0]
