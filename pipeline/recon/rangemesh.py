@@ -18,11 +18,14 @@ class RangeMeshConfig:
     """max_incidence_deg: triangles seen more obliquely than this are dropped (they bridge depth jumps).
     max_jump_mm: no triangle edge may span more depth than this.
     edge_ramp_px: confidence rises linearly from 0 at a missing sample to 1 at this distance (range px).
+    normal_smooth_px: normals come from depth smoothed by a Gaussian of this σ (range px), so depth
+    noise does not tilt them (registration weights residuals by them).
     """
 
     max_incidence_deg: float = 80.0
     max_jump_mm: float = 8.0
     edge_ramp_px: float = 4.0
+    normal_smooth_px: float = 0.0
 
 
 @dataclass
@@ -30,13 +33,15 @@ class RangeMesh:
     """One view's mesh on its organized grid (scanner frame, mm).
 
     points: (H, W, 3), NaN where missing; normals: (H, W, 3) unit, towards the scanner;
-    confidence: (H, W) in [0, 1], 0 where missing; faces: (M, 3) indices into the flattened grid.
+    confidence: (H, W) in [0, 1], 0 where missing; faces: (M, 3) indices into the flattened grid;
+    noise_mm: (H, W) local depth-noise estimate σ (set by spike correction; NaN = unknown).
     """
 
     points: F64
     normals: F64
     confidence: F64
     faces: NDArray[np.int64]
+    noise_mm: F64
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -73,6 +78,19 @@ def grid_normals(points: F64) -> F64:
     return n
 
 
+def smooth_points(points: F64, sigma_px: float) -> F64:
+    """Points moved along their rays to a normalised-convolution Gaussian smoothing of depth."""
+    if sigma_px <= 0:
+        return points
+    z = points[..., 2]
+    valid = np.isfinite(z)
+    num = ndimage.gaussian_filter(np.where(valid, z, 0.0), sigma_px, mode="constant", truncate=2.5)
+    den = ndimage.gaussian_filter(valid.astype(np.float64), sigma_px, mode="constant", truncate=2.5)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zs = np.where(valid, num / den, np.nan)
+        return points * (zs / z)[..., None]
+
+
 def grid_faces(points: F64, max_incidence_deg: float, max_jump_mm: float) -> NDArray[np.int64]:
     """Two triangles per grid quad, CCW seen from the scanner, dropping those over depth jumps."""
     h, w = points.shape[:2]
@@ -94,7 +112,7 @@ def grid_faces(points: F64, max_incidence_deg: float, max_jump_mm: float) -> NDA
     return tris[cosang >= np.cos(np.radians(max_incidence_deg))].astype(np.int64)
 
 
-def mesh_from_points(points: F64, config: RangeMeshConfig) -> RangeMesh:
+def mesh_from_points(points: F64, config: RangeMeshConfig, noise_mm: F64 | None = None) -> RangeMesh:
     """Mesh, normals and confidence of a scanner-frame point grid (H, W, 3), NaN where missing."""
     faces = grid_faces(points, config.max_incidence_deg, config.max_jump_mm)
     h, w = points.shape[:2]
@@ -103,12 +121,19 @@ def mesh_from_points(points: F64, config: RangeMeshConfig) -> RangeMesh:
     used = used.reshape(h, w)
     # samples in no triangle stay in ``points`` (stage 2 judges them) but get zero confidence
     pts = np.where(np.isfinite(points[..., 2:3]), points, np.nan)
-    normals = grid_normals(np.where(used[..., None], pts, np.nan))
+    normals = grid_normals(np.where(used[..., None], smooth_points(pts, config.normal_smooth_px), np.nan))
     ray = pts / np.linalg.norm(pts, axis=-1, keepdims=True)
     cos_inc = np.clip(-np.sum(normals * ray, axis=-1), 0.0, 1.0)
     dist = ndimage.distance_transform_edt(used)
     conf = np.where(used, cos_inc * np.clip(dist / config.edge_ramp_px, 0.0, 1.0), 0.0)
-    return RangeMesh(points=pts, normals=normals, confidence=np.nan_to_num(conf), faces=faces)
+    noise = np.full(points.shape[:2], np.nan) if noise_mm is None else noise_mm
+    return RangeMesh(points=pts, normals=normals, confidence=np.nan_to_num(conf), faces=faces, noise_mm=noise)
+
+
+def inverse_variance(noise_mm: F64, floor_mm: float = 0.05) -> F64:
+    """Weights 1/(σ² + floor²), normalised to 1 at σ = 0.1 mm; 1 where σ is unknown."""
+    w = (0.01 + floor_mm**2) / (np.nan_to_num(noise_mm, nan=0.1) ** 2 + floor_mm**2)
+    return np.asarray(w, dtype=np.float64)
 
 
 def range_to_mesh(range_mm: NDArray[np.floating], K: Intrinsics, config: RangeMeshConfig) -> RangeMesh:

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import Intrinsics, apply, homogeneous, invert, project_points
 from pipeline.recon.errors import LandmarkError, RegistrationError
-from pipeline.recon.rangemesh import RangeMesh
+from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 
 F64 = NDArray[np.float64]
 
@@ -37,7 +37,8 @@ class RegistrationConfig:
     min_landmarks: int = 3
     collinear_ratio: float = 0.02
     max_landmark_rms_mm: float = 6.0
-    landmark_reject_mm: float = 4.0
+    landmark_reject_mm: float = 2.5
+    min_landmark_confidence: float = 0.35
     icp: bool = True
     icp_iterations: int = 30
     icp_stride: int = 1
@@ -89,26 +90,28 @@ def sample_grid(points: F64, uv: F64) -> tuple[F64, NDArray[np.bool_]]:
     return out, ok
 
 
-def landmarks_3d(view: str, points: F64, landmarks_rgb: dict[str, tuple[float, float]]) -> dict[str, F64]:
-    """Scanner-frame 3-D landmarks (mm) of one view; raises LandmarkError naming the view and landmark."""
-    h, w = points.shape[:2]
+def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[float, float]],
+                 skipped: list[str] | None = None, min_confidence: float = 0.0) -> dict[str, F64]:
+    """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
+
+    A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
+    range data (a dark eyebrow, a pupil) or where the sample confidence is below ``min_confidence``
+    (grazing incidence or next to a hole, where a one-pixel click error moves the point by
+    millimetres) is left out and its name appended to ``skipped``.
+    """
+    h, w = mesh.points.shape[:2]
     out: dict[str, F64] = {}
     for name, (u, v) in landmarks_rgb.items():
-        if not (np.isfinite(u) and np.isfinite(v)) or u < 0 or v < 0 or u > 2 * w - 1 or v > 2 * h - 1:
+        if not (np.isfinite(u) and np.isfinite(v)) or u < -0.5 or v < -0.5 or u > 2 * w - 0.5 or v > 2 * h - 0.5:
             raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) is outside the "
                                 f"{2 * w}×{2 * h} image; re-place it in `station session`")
         uv = rgb_to_range_px(np.array([[u, v]]))
-        p, ok = sample_grid(points, uv)
-        if not ok[0]:
-            # fall back to the nearest valid sample within 1.5 range pixels (landmarks sit on edges of holes)
-            ui, vi = np.meshgrid(np.arange(w), np.arange(h))
-            d2 = (ui - uv[0, 0]) ** 2 + (vi - uv[0, 1]) ** 2
-            d2 = np.where(np.isfinite(points[..., 2]) & (d2 <= 1.5**2), d2, np.inf)
-            if not np.isfinite(d2.min()):
-                raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) has no range "
-                                    "data under it; move it onto the measured surface")
-            vv, uu = np.unravel_index(np.argmin(d2), d2.shape)
-            p = points[vv, uu][None]
+        p, ok = sample_grid(mesh.points, uv)
+        c, _ = sample_grid(mesh.confidence[..., None], uv)
+        if not ok[0] or c[0, 0] < min_confidence:
+            if skipped is not None:
+                skipped.append(name)
+            continue
         out[name] = p[0]
     return out
 
@@ -179,7 +182,9 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     ref = config.reference
     if ref not in meshes:
         raise RegistrationError(f"reference view {ref} is missing from the session")
-    lm3 = {v: landmarks_3d(v, meshes[v].points, landmarks_rgb.get(v, {})) for v in meshes}
+    no_range: dict[str, list[str]] = {v: [] for v in meshes}
+    lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence)
+           for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
     rep: dict[str, object] = {}
@@ -188,8 +193,10 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             continue
         common = sorted(set(lm3[v]) & set(ref_model))
         if len(common) < config.min_landmarks:
-            raise LandmarkError(f"view {v}: only {len(common)} landmark(s) in common with view {ref} "
-                                f"({', '.join(common) or 'none'}); at least {config.min_landmarks} are needed")
+            gone = sorted(set(no_range[v]) | set(no_range[ref]))
+            raise LandmarkError(f"view {v}: only {len(common)} usable landmark(s) in common with view {ref} "
+                                f"({', '.join(common) or 'none'}); at least {config.min_landmarks} are needed"
+                                + (f" (no reliable range data under {', '.join(gone)})" if gone else ""))
         src = apply(T_init[v], np.array([lm3[v][k] for k in common]))
         dst = np.array([ref_model[k] for k in common])
         _check_spread(v, common, dst, config.collinear_ratio)
@@ -206,7 +213,7 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
                                     f"{len(common)} landmarks); check the landmark placement in views {v} and {ref}")
         c = dst.mean(0)
         rep[v] = {
-            "landmarks": common, "dropped": dropped, "rms_mm": rms,
+            "landmarks": common, "dropped": dropped, "unusable": no_range[v], "rms_mm": rms,
             "per_landmark_mm": {k: float(e) for k, e in zip(common, np.linalg.norm(apply(M, src) - dst, axis=1),
                                                              strict=True)},
             "powell": info,
@@ -227,7 +234,7 @@ def _pair_correspondences(ma: RangeMesh, mb: RangeMesh, Ta: F64, Tb: F64, K: Int
     """Projective association: A's samples → B's range image. Returns model-frame p_a, q_b, n_b, weight."""
     pa = ma.points[::stride, ::stride].reshape(-1, 3)
     na = ma.normals[::stride, ::stride].reshape(-1, 3)
-    ca = ma.confidence[::stride, ::stride].ravel()
+    ca = (ma.confidence * inverse_variance(ma.noise_mm))[::stride, ::stride].ravel()
     ok = np.isfinite(pa[:, 2]) & (ca > 0)
     pa, na, ca = pa[ok], na[ok], ca[ok]
     pm = apply(Ta, pa)
@@ -235,22 +242,22 @@ def _pair_correspondences(ma: RangeMesh, mb: RangeMesh, Ta: F64, Tb: F64, K: Int
     T_b_from_model = invert(Tb)
     pb_s = apply(T_b_from_model, pm)
     uv = project_points(pb_s, K)
-    ui, vi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    h, w = mb.points.shape[:2]
-    inside = (ui >= 0) & (vi >= 0) & (ui < w) & (vi < h)
-    ui, vi = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
-    qb = mb.points[vi, ui]
-    nb = mb.normals[vi, ui]
-    cb = mb.confidence[vi, ui]
-    ok = inside & np.isfinite(qb[:, 2]) & np.all(np.isfinite(nb), axis=1) & (cb > 0)
+    # bilinear lookup keeps the in-plane offset p − q small, so normal noise adds little error
+    qb, ok_q = sample_grid(mb.points, uv)
+    nb, ok_n = sample_grid(mb.normals, uv)
+    cb, _ = sample_grid((mb.confidence * inverse_variance(mb.noise_mm))[..., None], uv)
+    nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
+    ok = ok_q & ok_n & (cb[:, 0] > 0)
+    cb = cb[:, 0]
     qm = apply(Tb, qb[ok])
     nbm = nb[ok] @ Tb[:3, :3].T
     pm, nm, w_ = pm[ok], nm[ok], (ca[ok] * cb[ok])
-    dist = np.abs(np.sum((pm - qm) * nbm, axis=1))
     cosn = np.sum(nm * nbm, axis=1)
     keep = (np.linalg.norm(pm - qm, axis=1) < reject_mm) & (cosn > np.cos(np.radians(max_normal_deg)))
-    del dist
-    return pm[keep], qm[keep], nbm[keep], w_[keep]
+    # symmetric point-to-plane: the mean of both normals halves the effect of either one's noise
+    n_sym = nm[keep] + nbm[keep]
+    n_sym /= np.maximum(np.linalg.norm(n_sym, axis=1, keepdims=True), 1e-12)
+    return pm[keep], qm[keep], n_sym, w_[keep]
 
 
 def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
@@ -344,7 +351,7 @@ def register(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tu
     else:
         T_fin, rep_icp = T_lm, {}
     lm_model = {v: {k: apply(T_fin[v], p[None])[0]
-                    for k, p in landmarks_3d(v, meshes[v].points, landmarks_rgb.get(v, {})).items()}
+                    for k, p in landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {})).items()}
                 for v in meshes}
     per_view = {}
     for v in meshes:

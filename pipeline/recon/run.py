@@ -157,6 +157,7 @@ class ReconResult:
     report: dict[str, Any]
     registration: Registration
     meshes: dict[str, RangeMesh]
+    spike_masks: dict[str, NDArray[np.bool_]]
     full_mesh: FullMesh
     grid_edit: EditResult
 
@@ -195,6 +196,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     # 1–2. per view
     meshes: dict[str, RangeMesh] = {}
     spike_keys: dict[str, str] = {}
+    spike_masks: dict[str, NDArray[np.bool_]] = {}
     figures["range_mesh"], figures["spikes"] = {}, {}
     for v in views:
         rm, k1, _ = timed("range_mesh", lambda v=v: cache.run(
@@ -203,7 +205,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         sr, k2, _ = timed("spikes", lambda rm=rm, k1=k1, v=v: cache.run(
             f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1}, lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes)))
         assert isinstance(sr, SpikeResult)
-        meshes[v.name], spike_keys[v.name] = sr.mesh, k2
+        meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
         figures["range_mesh"][v.name] = {"samples": int(np.isfinite(v.range_mm).sum()), "triangles": len(rm.faces)}
         figures["spikes"][v.name] = {"removed": int(sr.removed.sum()), "refilled": sr.refilled, "deleted": sr.deleted}
     # 3. registration
@@ -254,7 +256,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
                           "views": {v.name: v.view_id for v in views}},
               "figures": figures, "times_s": times, "provenance": cache.provenance,
               "poses_model_from_scanner": {n: T.tolist() for n, T in reg.T_final.items()}}
-    result = ReconResult(out, model, report, reg, meshes, fm, er)
+    result = ReconResult(out, model, report, reg, meshes, spike_masks, fm, er)
     timed("outputs", lambda: _write_outputs(out, result, imgs, K, cfg, t_start))
     return result
 

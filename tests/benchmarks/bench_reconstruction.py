@@ -1,0 +1,208 @@
+"""Reconstruction benchmark: accuracy figures, time per stage, wall time and peak memory over several
+simulated subjects. Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
+
+Per subject it writes two simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle;
+and one with head motion between views and 1.5 px ≈ 1 mm clicks for the landmark-only figure),
+reconstructs both, and compares against the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.geometry import apply, invert
+from pipeline.recon import evaluate as ev
+from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
+from pipeline.session_format import read_session
+from simulator.sessions import SessionTruth, write_simulated_session
+
+FACE_MARGIN_MM = 8.0
+
+
+def face_region(truth: SessionTruth, vertices_head: np.ndarray) -> np.ndarray:
+    """Vertices (head frame) inside the face: between the tragi in x, menton to above the brows in y,
+    in front of the ears in z."""
+    lm = truth.landmarks_head
+    x_lim = 0.5 * abs(lm["left_cheekbone"][0] - lm["right_cheekbone"][0])
+    y_lo = lm["menton"][1]
+    y_hi = max(lm["left_brow_outer"][1], lm["right_brow_outer"][1]) + 30.0
+    z_lo = 0.5 * (lm["left_tragus"][2] + lm["right_tragus"][2]) + 20.0
+    x, y, z = vertices_head.T
+    return (np.abs(x) <= x_lim) & (y >= y_lo) & (y <= y_hi) & (z >= z_lo)
+
+
+def head_frame(result: ReconResult, truth: SessionTruth, vertices_model: np.ndarray) -> np.ndarray:
+    """Reconstruction model frame → true head frame, through the reference (front) view."""
+    ref = next(v for v in truth.views.values() if v.view_id.startswith("front"))
+    T = invert(ref.T_scanner_from_head) @ invert(result.registration.T_final["front"])
+    return apply(T, vertices_model)
+
+
+def true_poses(truth: SessionTruth) -> dict[str, np.ndarray]:
+    """head_from_scanner of each view by view name: the relative poses registration must recover."""
+    return {vid.rsplit("-", 1)[0]: invert(v.T_scanner_from_head) for vid, v in truth.views.items()}
+
+
+def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> dict[str, Any]:
+    """Every accuracy figure of one reconstruction against its ground truth."""
+    reg = result.registration
+    Tt = true_poses(truth)
+    centre = np.array([0.0, 0.0, 900.0])
+    out: dict[str, Any] = {"landmark_registration": ev.pose_errors(reg.T_landmark, Tt, "front", centre),
+                           "icp_registration": ev.pose_errors(reg.T_final, Tt, "front", centre)}
+    fm = result.full_mesh
+    vh = head_frame(result, truth, fm.vertices)
+    face = face_region(truth, vh)
+    d = ev.signed_offsets(vh, truth.vertices_head, truth.faces)
+    out["merged_face"] = ev.summary(np.abs(d[face & ~fm.filled]))
+    out["merged_face"]["bias_mm"] = float(d[face & ~fm.filled].mean())
+    out["merged_all"] = ev.summary(np.abs(d[~fm.filled]))
+    out["filled_patches"] = ev.summary(np.abs(d[fm.filled & face]))
+    out["filled_patches_all"] = ev.summary(np.abs(d[fm.filled]))
+    out["interior_holes"] = int(result.report["figures"]["edit"]["open_boundaries"] - 1)
+    # spikes: the stage's removals against the injected ones
+    s = read_session(session_root)
+    det, inj, good, good_rm = 0, 0, 0, 0
+    for vid, vt in truth.views.items():
+        name = vid.rsplit("-", 1)[0]
+        removed = result.spike_masks[name]
+        rng = s.load_range_mm(s.view(vid))
+        present = np.isfinite(rng)
+        inj += int((vt.spike_mask & present).sum())
+        det += int((vt.spike_mask & present & removed).sum())
+        good += int((~vt.spike_mask & present).sum())
+        good_rm += int((~vt.spike_mask & present & removed).sum())
+    out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),
+                     "good_removed_fraction": good_rm / max(good, 1)}
+    red = result.report["figures"]["reduce"]
+    out["reduction"] = {k: red[k] for k in ("vertices_in", "vertices_out", "reduction", "rms_mm", "hausdorff_mm",
+                                            "border_moved_max_mm") if k in red}
+    out["texture"] = texture_psnr(result, truth)
+    return out
+
+
+def texture_psnr(result: ReconResult, truth: SessionTruth) -> dict[str, Any]:
+    """PSNR of the textured model against the true textured head, both rendered unlit from every view's
+    camera, over the face region both cover; one least-squares gain per channel first (absolute
+    exposure is not recoverable from the images), so the figure measures texture placement and blending."""
+    m = result.model
+    K = next(iter(truth.views.values())).K_range.rgb()
+    out: dict[str, Any] = {}
+    for vid, vt in truth.views.items():
+        name = vid.rsplit("-", 1)[0]
+        T_s_m = invert(result.registration.T_final[name])
+        img, cov = ev.render_textured(m.vertices, m.faces, m.uv, m.texture, K, T_s_m)
+        uv_true = np.stack([truth.uv[:, 0], 1.0 - truth.uv[:, 1]], axis=1)  # head uv: v = 0 first row
+        ref, cov_t = ev.render_textured(truth.vertices_head, truth.faces, uv_true, truth.albedo, K,
+                                        vt.T_scanner_from_head)
+        # face region of the true head seen in this view
+        from pipeline.render import Renderer
+        ren = Renderer(400, 400)
+        try:
+            fr = ren.render(truth.vertices_head, truth.faces, K, T_cam_from_mesh=vt.T_scanner_from_head,
+                            colors=face_region(truth, truth.vertices_head)[:, None].repeat(3, 1).astype(float),
+                            outputs=("albedo",))
+        finally:
+            ren.release()
+        assert fr.albedo is not None
+        mask = cov & cov_t & (fr.albedo[..., 0] > 128)
+        a = img[mask].astype(np.float64)
+        b = ref[mask].astype(np.float64)
+        g = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+        fitted = np.clip(img.astype(np.float64) * g, 0, 255).astype(np.uint8)
+        out[name] = {"psnr_db": ev.psnr(fitted, ref, mask), "psnr_raw_db": ev.psnr(img, ref, mask),
+                     "gain": [float(x) for x in g], "pixels": int(mask.sum())}
+    out["triangles_untextured"] = result.report["figures"]["texture"]["triangles_untextured"]
+    return out
+
+
+def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
+    root = work / f"s{seed}"
+    truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
+                                    wrinkle_depth_mm=0.3)
+    session = read_session(root)
+    t0 = time.perf_counter()
+    res = reconstruct(session, work / f"out{seed}", cfg, use_cache=False)
+    wall = time.perf_counter() - t0
+    fig = accuracy(res, truth, root)
+    fig["wall_s"] = wall
+    fig["times_s"] = res.report["times_s"]
+    # landmark-only registration with head motion between views and ≈1 mm clicks (1.5 RGB px at 0.67 mm/px)
+    root2 = work / f"m{seed}"
+    truth2 = write_simulated_session(root2, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.5,
+                                     motion_mm=2.0, motion_deg=1.5)
+    res2 = reconstruct(read_session(root2), work / f"outm{seed}", ReconConfig(report_images=False,
+                                                                             reduction_figures=False),
+                       use_cache=False)
+    Tt = true_poses(truth2)
+    c = np.array([0.0, 0.0, 900.0])
+    fig["motion_session"] = {"landmark_registration": ev.pose_errors(res2.registration.T_landmark, Tt, "front", c),
+                             "icp_registration": ev.pose_errors(res2.registration.T_final, Tt, "front", c),
+                             "turntable_only": ev.pose_errors(res2.registration.T_turntable, Tt, "front", c)}
+    return fig
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    args = ap.parse_args()
+    cfg = ReconConfig()
+    out: dict[str, Any] = {"subjects": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            out["subjects"][str(seed)] = run_subject(seed, Path(tmp), cfg)
+    subs = list(out["subjects"].values())
+
+    def worst(path: list[str]) -> float:
+        vals = []
+        for s in subs:
+            d: Any = s
+            for p in path:
+                d = d[p]
+            vals.append(d)
+        return float(max(vals))
+
+    def worst_views(sect: list[str], key: str) -> float:
+        vals = []
+        for s in subs:
+            d: Any = s
+            for p in sect:
+                d = d[p]
+            vals += [v[key] for v in d.values()]
+        return float(max(vals))
+
+    out["summary"] = {
+        "landmark_rotation_deg_max": worst_views(["motion_session", "landmark_registration"], "rotation_deg"),
+        "landmark_translation_mm_max": worst_views(["motion_session", "landmark_registration"], "translation_mm"),
+        "icp_rotation_deg_max": worst_views(["icp_registration"], "rotation_deg"),
+        "icp_translation_mm_max": worst_views(["icp_registration"], "translation_mm"),
+        "merged_face_rms_mm_max": worst(["merged_face", "rms_mm"]),
+        "merged_face_p99_mm_max": worst(["merged_face", "p99_mm"]),
+        "filled_rms_mm_max": worst(["filled_patches", "rms_mm"]),
+        "interior_holes_max": worst(["interior_holes"]),
+        "spikes_removed_min": float(min(s["spikes"]["removed_fraction"] for s in subs)),
+        "good_removed_max": worst(["spikes", "good_removed_fraction"]),
+        "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
+        "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
+        "border_moved_mm_max": worst(["reduction", "border_moved_max_mm"]),
+        "texture_psnr_db_min": float(min(v["psnr_db"] for s in subs for k, v in s["texture"].items()
+                                         if isinstance(v, dict))),
+        "untextured_triangles_max": worst(["texture", "triangles_untextured"]),
+        "wall_s_max": worst(["wall_s"]),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+    json.dump(out, sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()
