@@ -96,7 +96,8 @@ def save(path: Path, obj: Any) -> None:
     arrays: dict[str, np.ndarray] = {}
     doc = _encode(obj, arrays)
     buf = io.BytesIO()
-    np.savez(buf, __doc__=np.frombuffer(json.dumps(doc).encode(), dtype=np.uint8), **arrays)
+    arrays["__doc__"] = np.frombuffer(json.dumps(doc).encode(), dtype=np.uint8)
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:

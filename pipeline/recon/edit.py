@@ -117,7 +117,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     n3 = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
     radial = verts[faces].mean(axis=1) - grid.centre
     folded = int(((np.sum(n3 * radial, axis=1) <= 0) & tri_new).sum())
-    report = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
+    report: dict[str, object] = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
               "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
               "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
               "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),
@@ -144,3 +144,54 @@ def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArr
     comps = [verts[lab[verts] == k] for k in np.unique(lab[verts])]
     comps.sort(key=len, reverse=True)
     return comps
+
+
+def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Boundary loops as ordered vertex cycles (following each face's edge direction), longest first.
+    A vertex where two loops touch is walked once per loop."""
+    bnd = boundary_edges(faces)
+    nxt: dict[int, list[int]] = {}
+    for a, b in bnd:
+        nxt.setdefault(int(a), []).append(int(b))
+    used: set[tuple[int, int]] = set()
+    loops: list[NDArray[np.int64]] = []
+    for a0, b0 in bnd:
+        e0 = (int(a0), int(b0))
+        if e0 in used:
+            continue
+        loop = [e0[0]]
+        e = e0
+        while e not in used:
+            used.add(e)
+            loop.append(e[1])
+            cands = [c for c in nxt.get(e[1], []) if (e[1], c) not in used]
+            if not cands:
+                break
+            e = (e[1], cands[0])
+        loops.append(np.array(loop[:-1] if loop[-1] == loop[0] else loop, dtype=np.int64))
+    loops.sort(key=len, reverse=True)
+    return loops
+
+
+def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int = 80
+                      ) -> tuple[F64, NDArray[np.int64], int]:
+    """Mesh growth for the small holes the grid triangulation leaves where covered cells touch only
+    diagonally: each boundary loop but the outer (longest) one, up to ``max_vertices`` long, is closed
+    by a fan around its centroid, oriented like the surrounding faces. Returns the new mesh and the
+    number of loops closed."""
+    loops = boundary_loops(faces)
+    new_v = [vertices]
+    new_f = [faces]
+    n = len(vertices)
+    closed = 0
+    for loop in loops[1:]:
+        if len(loop) < 3 or len(loop) > max_vertices:
+            continue
+        c = vertices[loop].mean(axis=0)
+        new_v.append(c[None])
+        a, b = loop, np.roll(loop, -1)
+        # boundary edge a→b belongs to a face with that direction; the new face runs b→a
+        new_f.append(np.stack([b, a, np.full(len(loop), n)], axis=1))
+        n += 1
+        closed += 1
+    return np.concatenate(new_v), np.concatenate(new_f).astype(np.int64), closed

@@ -64,7 +64,8 @@ def psnr(a: NDArray[np.uint8], b: NDArray[np.uint8], mask: NDArray[np.bool_]) ->
 
 
 def render_textured(vertices: F64, faces: NDArray[np.integer], uv_obj: F64, texture: NDArray[np.uint8],
-                    K: Intrinsics, T_cam_from_model: F64, size: int = 400) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+                    K: Intrinsics, T_cam_from_model: F64, size: int = 400
+                    ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
     """Unlit render of a textured mesh (uv in OBJ convention) and its coverage mask."""
     ren = Renderer(size, size)
     try:

@@ -32,7 +32,7 @@ class MergeConfig:
     points' centroid (along model −Z) the centre of the directions lies; outlier_mm: a view further
     than this from the best-confidence view in a cell is left out there; margin_cells: empty border."""
 
-    spacing_mm: float = 0.8
+    spacing_mm: float = 1.0
     centre_back_mm: float = 90.0
     outlier_mm: float = 1.0
     min_weight: float = 1e-3

@@ -66,11 +66,14 @@ def reduce_mesh(vertices: F64, faces: NDArray[np.int64], config: ReduceConfig) -
                                 "reduction": float(1.0 - len(v_out) / len(vertices))})
 
 
-def reduction_error(full_v: F64, full_f: NDArray[np.int64], red_v: F64, red_f: NDArray[np.int64]
-                    ) -> dict[str, object]:
-    """Reduced vs full mesh: RMS and symmetric Hausdorff distance, and border displacement (mm)."""
-    d_fr = MeshDistance(red_v, red_f).distance(full_v)
-    d_rf = MeshDistance(full_v, full_f).distance(red_v)
+def reduction_error(full_v: F64, full_f: NDArray[np.int64], red_v: F64, red_f: NDArray[np.int64],
+                    stride: int = 1) -> dict[str, object]:
+    """Reduced vs full mesh: RMS and symmetric Hausdorff distance, and border displacement (mm).
+
+    stride > 1 checks every stride-th vertex only (a quick figure for the report; the benchmark
+    uses all)."""
+    d_fr = MeshDistance(red_v, red_f, k=8).distance(full_v[::stride])
+    d_rf = MeshDistance(full_v, full_f, k=8).distance(red_v[::stride])
     fb = np.unique(boundary_edges(full_f))
     rb_e = boundary_edges(red_f)
     # border vertices of the full mesh against the reduced border polyline (as thin triangles)
@@ -79,4 +82,4 @@ def reduction_error(full_v: F64, full_f: NDArray[np.int64], red_v: F64, red_f: N
     return {"full_to_reduced": summary(d_fr), "reduced_to_full": summary(d_rf),
             "rms_mm": float(np.sqrt(np.mean(d_fr**2))),
             "hausdorff_mm": float(max(d_fr.max(), d_rf.max())),
-            "border_moved_max_mm": float(d_border.max()) if len(d_border) else 0.0}
+            "border_moved_max_mm": float(d_border.max()) if len(d_border) else 0.0, "stride": stride}

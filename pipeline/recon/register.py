@@ -315,7 +315,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
         max_rot, max_tr = 0.0, 0.0
         for v in free:
             xv = x[col[v]:col[v] + 6]
-            D = homogeneous(Rotation.from_rotvec(xv[:3]).as_matrix(), xv[3:])
+            D = homogeneous(Rotation.from_rotvec(xv[:3]).as_matrix(), np.asarray(xv[3:], dtype=np.float64))
             T[v] = D @ T[v]
             max_rot = max(max_rot, float(np.degrees(np.linalg.norm(xv[:3]))))
             max_tr = max(max_tr, float(np.linalg.norm(xv[3:])))

@@ -76,12 +76,12 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
             files[f"merged_{n}"] = f"report_images/merged_{n}.png"
             _png(out / files[f"merged_{n}"], r.color)
         # 6: reduced mesh coloured by triangle size (small = blue)
-        m = result.model
-        area = 0.5 * np.linalg.norm(np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
-                                             m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]), axis=1)
+        fmod = result.model
+        area = 0.5 * np.linalg.norm(np.cross(fmod.vertices[fmod.faces[:, 1]] - fmod.vertices[fmod.faces[:, 0]],
+                                             fmod.vertices[fmod.faces[:, 2]] - fmod.vertices[fmod.faces[:, 0]]), axis=1)
         la = np.log(np.maximum(area, 1e-6))
         lo, hi = np.percentile(la, [2, 98])
-        fv = m.vertices[m.faces].reshape(-1, 3)
+        fv = fmod.vertices[fmod.faces].reshape(-1, 3)
         ff = np.arange(len(fv)).reshape(-1, 3)
         fc = np.repeat(_heat((la - lo) / max(hi - lo, 1e-9)), 3, axis=0)
         r = ren.render(fv, ff, Kr, T_cam_from_mesh=cam["front"], colors=fc, lighting=light, outputs=("color",),
@@ -90,16 +90,17 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
         files["reduced"] = "report_images/reduced.png"
         _png(out / files["reduced"], r.color)
         # 7: textured model from every camera (unlit albedo)
-        uv_gl = np.stack([m.uv[:, 0], 1.0 - m.uv[:, 1]], axis=1)
+        uv_gl = np.stack([fmod.uv[:, 0], 1.0 - fmod.uv[:, 1]], axis=1)
         for n, T in cam.items():
-            r = ren.render(m.vertices, m.faces, Kr, T_cam_from_mesh=T, uv=uv_gl, texture=m.texture,
+            r = ren.render(fmod.vertices, fmod.faces, Kr, T_cam_from_mesh=T, uv=uv_gl, texture=fmod.texture,
                            outputs=("color",), background=(255, 255, 255))
             assert r.color is not None
             files[f"textured_{n}"] = f"report_images/textured_{n}.png"
             _png(out / files[f"textured_{n}"], r.color)
     finally:
         ren.release()
-    _png(out / "report_images/texture.png", cv2.resize(result.model.texture, None, fx=0.5, fy=0.5))
+    _png(out / "report_images/texture.png", np.asarray(cv2.resize(result.model.texture, None, fx=0.5, fy=0.5),
+                                                       dtype=np.uint8))
     files["texture"] = "report_images/texture.png"
     (out / "report.md").write_text(_markdown(result.report, files))
 

@@ -23,7 +23,7 @@ from pipeline.errors import PipelineError, SessionFormatError
 from pipeline.face_model import FaceModel, save_face_model
 from pipeline.geometry import Intrinsics, T_scanner_from_model, invert
 from pipeline.recon.cache import StageCache, hash_array
-from pipeline.recon.edit import EditConfig, EditResult, boundary_components, edit_grid
+from pipeline.recon.edit import EditConfig, EditResult, boundary_components, close_small_loops, edit_grid
 from pipeline.recon.errors import LandmarkError, ReconstructionError, ViewDataError
 from pipeline.recon.merge import MergeConfig, MergeResult, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
@@ -56,6 +56,7 @@ class ReconConfig:
     texture: TextureConfig = field(default_factory=TextureConfig)
     report_images: bool = True
     reduction_figures: bool = True
+    reduction_figures_stride: int = 4
 
 
 def config_from_dict(doc: dict[str, Any]) -> ReconConfig:
@@ -240,7 +241,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     figures["reduce"] = dict(rr.report)
     if cfg.reduction_figures:
         figures["reduce"].update(timed("reduce_figures", lambda: reduction_error(
-            fm.vertices, fm.faces, rr.vertices, rr.faces)))
+            fm.vertices, fm.faces, rr.vertices, rr.faces, stride=cfg.reduction_figures_stride)))
     # 7. texture
     imgs = [ViewImage(v.name, v.rgb, reg.T_final[v.name]) for v in views]
     tr, k_tex, _ = timed("texture", lambda: cache.run(
@@ -268,7 +269,10 @@ def _merge_small(mr: MergeResult) -> MergeResult:
 
 def _full_mesh(er: EditResult) -> FullMesh:
     v, f, cells = grid_mesh(er.grid)
-    return FullMesh(v, f, er.grid.filled.ravel()[cells])
+    filled = er.grid.filled.ravel()[cells]
+    v2, f2, n_closed = close_small_loops(v, f)
+    er.report["small_loops_closed"] = n_closed
+    return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
 
 
 def model_landmarks(reg: Registration, vertices: F64, faces: NDArray[np.int64], reference: str

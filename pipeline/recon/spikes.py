@@ -73,8 +73,8 @@ def _median_of(Zn: F64) -> F64:
     return np.where(n > 0, med, np.nan)
 
 
-def local_fit(z: F64, usable: NDArray[np.bool_], config: SpikeConfig, sigma_mm: float = 0.15
-              ) -> tuple[F64, F64, NDArray[np.int64], F64]:
+def local_fit(z: F64, usable: NDArray[np.bool_], config: SpikeConfig, sigma_mm: float = 0.15,
+              only: NDArray[np.bool_] | None = None) -> tuple[F64, F64, NDArray[np.int64], F64]:
     """Robust leave-one-out quadratic prediction of z at every finite sample, the local residual RMS
     of the inliers, and the inlier count.
 
@@ -85,7 +85,7 @@ def local_fit(z: F64, usable: NDArray[np.bool_], config: SpikeConfig, sigma_mm: 
     h, w = z.shape
     zu = np.where(usable, z, np.nan)
     pad = np.pad(zu, r, constant_values=np.nan)
-    vv, uu = np.nonzero(np.isfinite(z))
+    vv, uu = np.nonzero(np.isfinite(z) if only is None else np.isfinite(z) & only)
     offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)]
     B = np.array([[1.0, du, dv, du * du, dv * dv, du * dv] for dv, du in offsets])  # (24, 6)
     BB = (B[:, :, None] * B[:, None, :]).reshape(len(B), 36)
@@ -133,8 +133,16 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     flagged = np.zeros_like(valid)
     sigma = 0.15
     pred, rms, support = z, np.full(z.shape, np.nan), np.zeros(z.shape, dtype=np.int64)
-    for _ in range(config.passes):
-        pred, rms, support, nn = local_fit(z, valid & ~flagged, config, sigma)
+    nn = np.full(z.shape, np.inf)
+    for k in range(config.passes):
+        # later passes only revisit samples whose window held a flagged one
+        near = None if k == 0 else ndimage.binary_dilation(flagged, np.ones((2 * config.radius_px + 1,) * 2))
+        p_, r_, s_, n_ = local_fit(z, valid & ~flagged, config, sigma, near)
+        if near is None:
+            pred, rms, support, nn = p_, r_, s_, n_
+        else:
+            pred, rms = np.where(near, p_, pred), np.where(near, r_, rms)
+            support, nn = np.where(near, s_, support), np.where(near, n_, nn)
         fit_ok = valid & (support >= config.min_support)
         # a robust view-wide noise level: a local RMS is inflated by a neighbouring spike
         sigma = float(np.median(rms[fit_ok])) if fit_ok.any() else 0.15

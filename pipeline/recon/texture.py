@@ -33,7 +33,7 @@ class TextureConfig:
     to full weight; depth_tol_mm: visibility tolerance; min_cos: views more oblique only fill in
     texels no better view sees."""
 
-    texel_mm: float = 0.4
+    texel_mm: float = 0.5
     max_size: int = 2048
     angle_power: float = 3.0
     edge_ramp_px: float = 12.0
