@@ -129,7 +129,8 @@ class HeadModel:
     uv (N, 2) float32 in [0, 1] (v = 0 is the texture's first row); albedo (H, W, 3) uint8 RGB;
     landmarks maps every name of pipeline.landmarks.LANDMARKS to a head-frame point on the mesh;
     landmark_faces gives the triangle each landmark lies on. mirror_index[i] is the vertex that
-    mirrors vertex i across x = 0 (exact for :func:`symmetric` identities).
+    mirrors vertex i across x = 0 (exact for :func:`symmetric` identities). extras holds per-vertex
+    weights: "front_weight" (facial features applied) and "nostril_weight" (inside a nostril).
     """
 
     identity: Identity
@@ -265,14 +266,15 @@ def _azimuths() -> F64:
 
 
 def _elevations(wrinkle_y: float) -> F64:
-    """Ring elevations (rad): dense over the face, and over the forehead wrinkle band (always, so
-    heads with and without the wrinkle share one grid)."""
+    """Ring elevations (rad): dense over the face, under the chin, and over the forehead wrinkle
+    band (always, so heads with and without the wrinkle share one grid)."""
     lim = np.radians(ELEVATION_LIMIT_DEG)
     g = np.linspace(-lim, lim, 4001)
     bw = np.arctan2(wrinkle_y - CENTRE[1], 85.0 - CENTRE[2])
     dens = (0.3 + np.exp(-0.5 * ((g - np.radians(-8)) / np.radians(33)) ** 2)
             + 0.6 * np.exp(-0.5 * ((g - np.radians(-12)) / np.radians(12)) ** 2)
-            + 1.5 * np.exp(-0.5 * ((g - bw) / np.radians(3.0)) ** 2))
+            + 1.5 * np.exp(-0.5 * ((g - bw) / np.radians(3.0)) ** 2)
+            + 0.5 * np.exp(-0.5 * ((g - np.radians(-70)) / np.radians(8.0)) ** 2))   # under the chin
     return _warp(N_ELEVATION, -lim, lim, dens, g)
 
 
@@ -489,7 +491,7 @@ def _nostrils(v: F64, p: Identity, lay: FaceLayout) -> F64:
     return v + (7.0 * nostril_weights(v, p, lay))[:, None] * direction
 
 
-def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32], NDArray[np.float32], F64]:
+def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32], NDArray[np.float32], F64, F64]:
     alpha, beta = _azimuths(), _elevations(lay.wrinkle_y)
     A, B = np.meshgrid(alpha, beta)
     pts = base_points(A, B, p)
@@ -505,8 +507,9 @@ def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32]
     uu = (A + np.pi) / (2 * np.pi)
     vv = (lim - B) / (2 * lim)
     uv = np.concatenate([np.stack([uu, vv], -1).reshape(-1, 2), [[0.5, 1.0], [0.5, 0.0]]]).astype(np.float32)
+    nostril = nostril_weights(v, p, lay)
     v = _nostrils(v, p, lay)
-    return v, faces, uv, front
+    return v, faces, uv, front, nostril
 
 
 def _mirror_index(rows: int, cols: int) -> NDArray[np.int64]:
@@ -582,7 +585,7 @@ def build_head(identity: Identity) -> HeadModel:
     from simulator.albedo import albedo_texture
 
     lay = face_layout(identity)
-    v, faces, uv, front = _mesh_geometry(identity, lay)
+    v, faces, uv, front, nostril = _mesh_geometry(identity, lay)
     # Texel centres → base (x, y) through the same parametrisation as the vertices.
     rows, cols = TEXTURE_SIZE
     lim = np.radians(ELEVATION_LIMIT_DEG)
@@ -597,4 +600,4 @@ def build_head(identity: Identity) -> HeadModel:
     return HeadModel(identity=identity, layout=lay, vertices=v, faces=faces, uv=uv, albedo=albedo,
                      landmarks=landmarks, landmark_faces=lm_faces,
                      mirror_index=_mirror_index(N_ELEVATION, N_AZIMUTH + 1),
-                     extras={"front_weight": front.reshape(-1)})
+                     extras={"front_weight": front.reshape(-1), "nostril_weight": nostril})

@@ -66,7 +66,7 @@ class OpticsConfig:
     spikes: bool = True
     spike_rate: float = 0.25             # probability of a spike on a full-strength edge sample
     spike_mm: tuple[float, float] = (1.0, 4.0)
-    max_incidence_deg: float = 80.0      # to the camera and to the laser
+    max_incidence_deg: float = 75.0      # to the camera and to the laser
     dark_threshold: float = 0.07         # minimum laser return (relative units) for a range sample
     depth_of_field_mm: float = 300.0
     rgb_read_noise: float = 0.004        # in linear units of full scale, at 0 dB

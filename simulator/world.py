@@ -110,14 +110,15 @@ class SimWorld:
     calibration_error: scale of the seeded difference between the true set-up and the nominal one
     (axis point σ 2 mm, axis tilt σ 0.3°, focal length σ 0.3 %; 0 = the nominal set-up is exact);
     landmark_noise_px: σ of the simulated operator's clicks (RGB px);
-    axis_distance_mm: nominal distance from the scanner to the turntable axis (0.6–2.5 m range).
+    axis_distance_mm: nominal distance from the scanner to the turntable axis (0.6–2.5 m range);
+    scene: any other mesh to put on the table instead (e.g. simulator.targets.plane_target(100)).
     """
 
     def __init__(self, seed: int = 0, *, target: str | None = None, identity: Identity | None = None,
                  head: HeadModel | None = None, motion_mm: float = 0.0, motion_deg: float | None = None,
                  calibration_error: float = 0.0, landmark_noise_px: float = 1.0,
                  axis_distance_mm: float = NOMINAL_AXIS_DISTANCE_MM, optics: OpticsConfig | None = None,
-                 sphere_radius_mm: float = 60.0) -> None:
+                 sphere_radius_mm: float = 60.0, scene: SceneMesh | None = None) -> None:
         if target is not None and target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS} or None, got {target!r}")
         if not 500.0 <= axis_distance_mm <= 2600.0:
@@ -129,7 +130,9 @@ class SimWorld:
         self.landmark_noise_px = float(landmark_noise_px)
         self.axis_distance_mm = float(axis_distance_mm)
         self.head: HeadModel | None = None
-        if target is None:
+        if scene is not None:
+            self.mesh = scene
+        elif target is None:
             self.head = head or build_head(identity or sample_identity(self.seed))
             self.mesh = head_scene_mesh(self.head)
         elif target == "sphere":
