@@ -34,7 +34,7 @@ def colorize_range(range_mm: NDArray[np.floating], size: int = RGB_SIZE) -> NDAr
         bgr = cv2.applyColorMap(np.rint(255 * (1 - np.nan_to_num(t))).astype(np.uint8), cv2.COLORMAP_TURBO)
         out = bgr[:, :, ::-1].copy()
         out[~ok] = 0
-    return cv2.resize(out, (size, size), interpolation=cv2.INTER_NEAREST)
+    return np.asarray(cv2.resize(out, (size, size), interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
 
 
 def _write_png(path: Path, rgb: NDArray[np.uint8]) -> None:

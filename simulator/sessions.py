@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from drivers.scanner_protocol import DEFAULT_SETTINGS, RANGE_WINDOW_BEFORE_FOCUS_MM
 from pipeline.errors import SessionFormatError
 from pipeline.geometry import Intrinsics, apply
-from pipeline.session_format import Session, SessionWriter, ViewCapture, read_session
+from pipeline.session_format import MANIFEST, Session, SessionWriter, ViewCapture, read_session
 from simulator.head import Identity, build_head, sample_identity, symmetric
 from simulator.optics import SCALE_MM, OpticsConfig
 from simulator.world import SimWorld
@@ -109,6 +109,8 @@ def write_simulated_session(root: Path | str, *, seed: int,
     mirror_symmetric: remove left/right differences; wrinkle_depth_mm: add a forehead wrinkle.
     Returns the ground truth (also stored as the "simulator-truth" attachment).
     """
+    if (Path(root) / MANIFEST).exists():
+        raise SessionFormatError(f"{root} already holds a session; choose an empty directory")
     p = identity or sample_identity(seed)
     if mirror_symmetric:
         p = symmetric(p)

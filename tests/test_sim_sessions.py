@@ -1,0 +1,104 @@
+"""Simulated sessions on disk (session format v1) with their ground truth, and the preview gallery."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.errors import SessionFormatError
+from pipeline.geometry import apply, project_points
+from pipeline.session_format import SessionWriter, read_session
+from simulator.gallery import colorize_range, write_gallery
+from simulator.sessions import TRUTH_KIND, SessionTruth, load_truth, write_simulated_session
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SessionTruth]:
+    root = tmp_path_factory.mktemp("sim") / "session"
+    truth = write_simulated_session(root, seed=31, landmark_noise_px=0.0, calibration_error=1.0,
+                                    nominal_calibration=True, motion_mm=1.0)
+    return root, truth
+
+
+def test_session_is_complete_and_valid(session: tuple[Path, SessionTruth]) -> None:
+    root, truth = session
+    s = read_session(root, verify=True)
+    assert s.manifest["state"] == "complete"
+    views = s.accepted_views()
+    assert [v.name for v in views] == ["right45", "front", "left45"]
+    assert [v.planned_angle_deg for v in views] == [45.0, 0.0, -45.0]
+    assert s.calibration.source == "nominal"
+    assert s.calibration.axis_point_mm == (0.0, 0.0, 1000.0)
+    assert s.attachments(TRUTH_KIND) == ["truth/simulator-truth.npz"]
+    for v in views:
+        assert v.landmark_source == "simulated"
+        assert len(v.landmarks) >= 15
+        r = s.load_range_mm(v)
+        vt = truth.views[v.id]
+        ok = np.isfinite(r)
+        assert 0.1 < ok.mean() < 0.6
+        assert np.array_equal(ok, np.isfinite(vt.true_depth_mm) & (vt.missing_reason == 0))
+        # The stored range is the simulated one: noise-level agreement with the truth off the spikes.
+        err = np.abs(r - vt.true_depth_mm)[ok & ~vt.spike_mask]
+        assert np.median(err) < 0.2
+        # With zero click noise the landmarks are the true projections of the 3-D landmarks.
+        for name, (u, vv) in v.landmarks.items():
+            p = apply(vt.T_scanner_from_head, truth.landmarks_head[name][None])
+            assert np.allclose(project_points(p, vt.K_range.rgb())[0], (u, vv), atol=1e-6), name
+
+
+def test_truth_round_trips(session: tuple[Path, SessionTruth]) -> None:
+    root, truth = session
+    loaded = load_truth(root)
+    assert loaded.seed == 31
+    assert np.array_equal(loaded.vertices_head, truth.vertices_head)
+    assert np.array_equal(loaded.faces, truth.faces)
+    assert np.array_equal(loaded.albedo, truth.albedo)
+    assert set(loaded.landmarks_head) == set(truth.landmarks_head)
+    for vid, v in truth.views.items():
+        lv = loaded.views[vid]
+        assert np.array_equal(lv.T_scanner_from_head, v.T_scanner_from_head)
+        assert np.array_equal(lv.spike_mask, v.spike_mask)
+        assert lv.K_range == v.K_range
+        assert lv.clicked_landmarks_px == v.clicked_landmarks_px
+    # Head motion between views: the per-view placement differs from the nominal one.
+    assert not np.allclose(truth.views["front-1"].T_model_from_head, truth.T_model_from_head)
+    assert np.allclose(loaded.vertices_model, apply(truth.T_model_from_head, truth.vertices_head))
+
+
+def test_existing_session_is_not_overwritten_and_truthless_session_is_refused(
+        session: tuple[Path, SessionTruth], tmp_path: Path) -> None:
+    root, _ = session
+    with pytest.raises(SessionFormatError, match="already holds a session"):
+        write_simulated_session(root, seed=1)
+    plain = tmp_path / "plain"
+    cal = read_session(root).calibration
+    with SessionWriter.create(plain, "x", {"scanner": "s", "turntable": "t"}, cal, "0"):
+        pass
+    with pytest.raises(SessionFormatError, match="simulator-truth"):
+        load_truth(plain)
+
+
+def test_gallery_writes_range_and_rgb_previews(tmp_path: Path) -> None:
+    paths = write_gallery(tmp_path, seeds=(2,), views=(("front", 0.0), ("left45", -45.0)))
+    names = sorted(p.name for p in paths)
+    assert names == ["gallery.png", "seed2-front-range.png", "seed2-front-rgb.png",
+                     "seed2-left45-range.png", "seed2-left45-rgb.png"]
+    sheet = cv2.imread(str(tmp_path / "gallery.png"))
+    assert sheet.shape == (400, 4 * 400, 3)
+    rng = cv2.imread(str(tmp_path / "seed2-front-range.png"))
+    assert rng.shape == (400, 400, 3)
+    assert (rng.sum(axis=2) == 0).mean() > 0.3          # background and dropouts are black
+    assert (rng.sum(axis=2) > 0).mean() > 0.1
+
+
+def test_colorize_range_marks_missing_black() -> None:
+    r = np.full((200, 200), np.nan, np.float32)
+    r[50:150, 50:150] = np.linspace(800, 900, 100)[None, :]
+    img = colorize_range(r)
+    assert img.shape == (400, 400, 3)
+    assert img[0, 0].tolist() == [0, 0, 0]
+    assert img[200, 110].tolist() != img[200, 290].tolist()     # near and far differ in colour
