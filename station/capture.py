@@ -43,7 +43,8 @@ from station.quality import QualityReport, evaluate_view
 LOG_NAME = "capture.log"
 PREVIEW_DIR = "previews"
 DISK_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT, errno.EFBIG, errno.EPERM}
-RECONNECT_DELAYS_S = (0.2, 0.5, 1.0, 2.0)
+RECONNECT_DELAYS_S = (0.2, 0.5, 1.0, 2.0, 4.0)
+RECONNECT_CYCLES = 3
 TRANSIENT_RETRIES = 2
 
 log = logging.getLogger("station.capture")
@@ -419,34 +420,27 @@ class CaptureSession:
     def _recover(self, device: str, what: str, fn: Callable[[], Any], reopen: bool = True) -> Any:
         """Run a device call; recover from transient faults, reconnect after a lost link.
 
-        Timeouts, protocol errors (corrupt or short frames) and device-reported errors are
-        retried; every call here is safe to repeat (moves are absolute, a scan is re-triggered).
-        A lost connection is re-opened with back-off. An alarm is never cleared automatically:
-        the operator must look at the table first.
+        Timeouts, protocol errors (corrupt or short frames), device-reported errors (busy) and
+        a table that stopped short are retried; every call here is safe to repeat (moves are
+        absolute, a scan is re-triggered). A lost connection is re-opened with back-off, as
+        often as it is lost, up to ``RECONNECT_CYCLES`` times per call. An alarm is never
+        cleared automatically: the operator must look at the table first.
         """
         attempts = 0
-        reconnects = 0
+        cycles = 0
         while True:
             try:
                 return fn()
             except TurntableAlarm as exc:
                 raise StationError(f"turntable alarm during {what}: {exc}. Check that nothing blocks the "
-                                   f"table, clear the alarm, then resume. {self._resume_hint()}") from exc
+                                   f"table and that it stands at its reference mark, then resume. "
+                                   f"{self._resume_hint()}") from exc
             except ConnectionLost as exc:
-                if not reopen or reconnects >= len(RECONNECT_DELAYS_S):
-                    raise StationError(f"the {device} connection was lost during {what} and did not come "
-                                       f"back ({exc}). Check the cable and power. {self._resume_hint()}") from exc
-                delay = RECONNECT_DELAYS_S[reconnects]
-                reconnects += 1
-                log.warning("%s lost during %s: %s; reconnecting in %.1f s", device, what, exc, delay)
-                self.ui.say(f"  the {device} connection was lost ({exc}); reconnecting …")
-                self._sleep(delay)
-                try:
-                    self._reconnect(device)
-                except ConnectionLost as again:
-                    log.warning("reconnect %d failed: %s", reconnects, again)
-                except DeviceError as again:
-                    log.warning("reconnect %d failed: %s", reconnects, again)
+                if not reopen or cycles >= RECONNECT_CYCLES:
+                    raise StationError(f"the {device} connection was lost during {what} ({exc}). "
+                                       f"Check the cable and power. {self._resume_hint()}") from exc
+                cycles += 1
+                self._reconnect_with_backoff(device, what, exc)
             except (DeviceTimeout, ProtocolError, DeviceReportedError, TurntableStalled) as exc:
                 if attempts >= TRANSIENT_RETRIES:
                     raise StationError(f"the {device} failed during {what} {attempts + 1} times: {exc}. "
@@ -454,6 +448,26 @@ class CaptureSession:
                 attempts += 1
                 log.warning("%s %s failed (%s); retry %d", device, what, exc, attempts)
                 self.ui.say(f"  {device}: {exc}; trying again ({attempts}/{TRANSIENT_RETRIES})")
+
+    def _reconnect_with_backoff(self, device: str, what: str, cause: DeviceError) -> None:
+        """Re-open a lost device, waiting longer after each failed try; StationError when it stays away."""
+        log.warning("%s lost during %s: %s", device, what, cause)
+        self.ui.say(f"  the {device} connection was lost ({cause}); reconnecting …")
+        last: DeviceError = cause
+        for i, delay in enumerate(RECONNECT_DELAYS_S, start=1):
+            self._sleep(delay)
+            try:
+                self._reconnect(device)
+            except DeviceError as exc:
+                log.warning("reconnect %d of the %s failed: %s", i, device, exc)
+                last = exc
+                continue
+            log.info("%s reconnected after %d tries", device, i)
+            self.ui.say(f"  the {device} is back.")
+            return
+        waited = sum(RECONNECT_DELAYS_S)
+        raise StationError(f"the {device} connection was lost during {what} and did not come back within "
+                           f"{waited:.0f} s ({last}). Check the cable and power. {self._resume_hint()}") from cause
 
     def _reconnect(self, device: str) -> None:
         if device == "scanner":

@@ -37,7 +37,8 @@ def real_openers(cfg: StationConfig) -> DeviceOpeners:
 
     return DeviceOpeners(
         scanner=lambda: Scanner.open(cfg.scanner_uri, timeout_s=cfg.scanner_timeout_s),
-        turntable=lambda: Turntable.open(cfg.turntable_port),
+        turntable=lambda: Turntable.open(cfg.turntable_port, tolerance_deg=cfg.turntable_tolerance_deg,
+                                         feed_deg_per_min=cfg.turntable_feed_deg_min),
     )
 
 

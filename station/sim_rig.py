@@ -14,7 +14,7 @@ import os
 import pickle
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -80,9 +80,11 @@ class _RecordingSource:
     up from the frame it received (no side channel through the device protocol).
     """
 
-    def __init__(self, world: SimWorld, scan_motion: Mapping[int, float] | None = None) -> None:
+    def __init__(self, world: SimWorld, scan_motion: Mapping[int, float] | None = None,
+                 on_capture: Callable[[int], None] | None = None) -> None:
         self.world = world
         self.scan_motion = dict(scan_motion or {})
+        self.on_capture = on_capture
         self.captures = 0
         self._lock = threading.Lock()
         self._truth: OrderedDict[str, Any] = OrderedDict()
@@ -95,6 +97,8 @@ class _RecordingSource:
         with self._lock:
             index = self.captures
             self.captures += 1
+        if self.on_capture is not None:
+            self.on_capture(index)
         if index in self.scan_motion:
             self.world.inject_scan_motion(self.scan_motion[index])
         cap = self.world.capture(settings)
@@ -130,15 +134,16 @@ class SimRig:
 
         return Scanner.open(self.scanner_uri, backend=self.scanner_backend, timeout_s=timeout_s)
 
-    def open_turntable(self) -> Any:
+    def open_turntable(self, tolerance_deg: float = 0.05, feed_deg_per_min: float | None = None) -> Any:
         from drivers.turntable import Turntable
 
-        return Turntable.open(self.grbl.port)
+        return Turntable.open(self.grbl.port, tolerance_deg=tolerance_deg, feed_deg_per_min=feed_deg_per_min)
 
     def openers(self, cfg: StationConfig) -> DeviceOpeners:
         """Openers for a capture session, with the simulator's landmark and truth hooks."""
         return DeviceOpeners(scanner=lambda: self.open_scanner(cfg.scanner_timeout_s),
-                             turntable=self.open_turntable,
+                             turntable=lambda: self.open_turntable(cfg.turntable_tolerance_deg,
+                                                                   cfg.turntable_feed_deg_min),
                              landmarks=self.clicked_landmarks, truth=self.frame_truth)
 
     # -- simulator hooks (ground truth of a received frame)
@@ -217,7 +222,8 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
               scan_motion: Mapping[int, float] | None = None, target: str | None = None,
               scanner_faults: ScannerFaults | None = None, grbl_faults: GrblFaults | None = None,
               world: SimWorld | None = None, serial: str = "VV000001", calibration_error: float = 0.0,
-              tcp_address: tuple[str, int] = ("127.0.0.1", 0)) -> SimRig:
+              tcp_address: tuple[str, int] = ("127.0.0.1", 0),
+              on_capture: Callable[[int], None] | None = None) -> SimRig:
     """Start the simulated scanner and turntable.
 
     seed: virtual subject; transport: "usb" (pyusb backend, in process) or "tcp" (socket);
@@ -239,7 +245,7 @@ def start_rig(seed: int = 0, *, transport: str = "usb", time_scale: float = 1.0,
         world = SimWorld(seed=seed, target=target, head=head, motion_mm=motion_mm,
                          calibration_error=calibration_error)
     w = world
-    source = _RecordingSource(w, scan_motion)
+    source = _RecordingSource(w, scan_motion, on_capture)
     device = ScannerDevice(source, serial=serial, scan_time_s=VIVID_SCAN_TIME_S / time_scale,
                            faults=scanner_faults)
     grbl = GrblEmulator(time_scale=time_scale, on_position=w.set_table_angle, faults=grbl_faults, seed=seed)
