@@ -161,6 +161,7 @@ class ReconResult:
     spike_masks: dict[str, NDArray[np.bool_]]
     full_mesh: FullMesh
     grid_edit: EditResult
+    texture: TextureResult
 
 
 def _json_hash(obj: Any) -> str:
@@ -257,7 +258,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
                           "views": {v.name: v.view_id for v in views}},
               "figures": figures, "times_s": times, "provenance": cache.provenance,
               "poses_model_from_scanner": {n: T.tolist() for n, T in reg.T_final.items()}}
-    result = ReconResult(out, model, report, reg, meshes, spike_masks, fm, er)
+    result = ReconResult(out, model, report, reg, meshes, spike_masks, fm, er, tr)
     timed("outputs", lambda: _write_outputs(out, result, imgs, K, cfg, t_start))
     return result
 

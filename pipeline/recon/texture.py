@@ -8,7 +8,10 @@ stretch is reported. Each texel is placed on the final mesh by rendering the mes
 
 - visibility: depth test against the final mesh rendered from that view's camera;
 - weight: cos(viewing angle)^p × a ramp on the distance to depth discontinuities in that render;
-- exposure: per-view, per-channel gains matched to the reference view on texels both see well.
+- exposure: per-view, per-channel gains matched to the reference view on texels both see well;
+- de-lighting: each view's image is divided by the Lambertian shading of the capture lights (fixed
+  to the scanner, so they light every view differently); what is blended is then the surface
+  colour, and views agree where they overlap instead of carrying their own shading into the blend.
 """
 
 from __future__ import annotations
@@ -41,6 +44,13 @@ class TextureConfig:
     min_cos: float = 0.15
     reference: str = "front"
     exposure: bool = True
+    delight: bool = True
+    ambient: float = 0.10
+    # the capture lighting fixed to the scanner (flash and room light): direction from the surface
+    # towards the light in the scanner frame, and relative intensity. These describe the simulated
+    # VIVID-class rig; a real rig is measured once with a white target and set in the config file.
+    lights: tuple[tuple[tuple[float, float, float], float], ...] = (((0.0, -0.25, -1.0), 0.50),
+                                                                  ((-0.6, -0.8, -0.5), 0.22))
 
 
 @dataclass
@@ -48,6 +58,7 @@ class TextureResult:
     uv: F64  # (N, 2) OBJ convention (v = 0 at the bottom row)
     texture: NDArray[np.uint8]  # (H, W, 3) RGB
     report: dict[str, object]
+    untextured: NDArray[np.bool_]  # (M,) faces with texels but none seen by any view
 
 
 @dataclass
@@ -117,7 +128,7 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     N = np.where(inside[..., None], fn[np.maximum(tri, 0)], 0.0)
     pts, nrm = P[inside], N[inside]
     K = K_range.rgb()
-    cols, wts = [], []
+    cols, wts, shades = [], [], []
     ren = Renderer(400, 400)
     try:
         for view in views:
@@ -142,7 +153,16 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
             # oblique or edge texels get a tiny weight, not zero, so a texel any view sees is textured
             w = np.where(visible & (cosv > 0), np.where(cosv > config.min_cos, 1.0, 1e-3)
                          * np.clip(cosv, 1e-3, 1) ** config.angle_power * np.maximum(ramp, 1e-2), 0.0)
-            cols.append(bilinear(view.rgb.astype(np.float64), uvp))
+            c = bilinear(view.rgb.astype(np.float64), uvp)
+            if config.delight:
+                n_cam = nrm @ T_s_from_m[:3, :3].T
+                shade = np.full(len(n_cam), config.ambient)
+                for ldir, inten in config.lights:
+                    ld = np.asarray(ldir, dtype=np.float64)
+                    shade += inten * np.clip(n_cam @ (ld / np.linalg.norm(ld)), 0.0, None)
+                c = c / np.maximum(shade, 0.05)[:, None]
+                shades.append(shade)
+            cols.append(c)
             wts.append(w)
     finally:
         ren.release()
@@ -160,7 +180,14 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
                 gains[n] = [float(x) for x in g]
     W = np.stack(wts)
     wsum = W.sum(0)
-    C = np.einsum("kn,knc->nc", W, np.stack(cols)) / np.maximum(wsum, 1e-12)[:, None]
+    brightness = 1.0
+    if config.delight and shades:
+        # back to display range: the reference view's typical shading, so the texture is as bright
+        # as that view's image where it is lit head-on
+        ri = names.index(config.reference) if config.reference in names else 0
+        seen = wts[ri] > 0.2
+        brightness = float(np.median(shades[ri][seen])) if seen.any() else 1.0
+    C = brightness * np.einsum("kn,knc->nc", W, np.stack(cols)) / np.maximum(wsum, 1e-12)[:, None]
     tex = np.zeros((th, tw, 3), dtype=np.float64)
     covered = np.zeros((th, tw), dtype=bool)
     idx = np.flatnonzero(inside.ravel())
@@ -186,6 +213,6 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
               "texels_on_mesh": int(inside.sum()), "texels_unseen": int((inside & ~covered).sum()),
               "triangles_untextured": int((rasterised & ~seen_tri).sum()),
               "triangles_below_texel": int((~rasterised).sum()),
-              "exposure_gains": gains,
+              "exposure_gains": gains, "delight_brightness": brightness,
               "texels_by_view": {n: int((w > 0).sum()) for n, w in zip(names, wts, strict=True)}}
-    return TextureResult(uv=uv, texture=tex8, report=report)
+    return TextureResult(uv=uv, texture=tex8, report=report, untextured=rasterised & ~seen_tri)

@@ -23,6 +23,8 @@ from pipeline.geometry import apply, invert
 from pipeline.recon import evaluate as ev
 from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
 from pipeline.session_format import read_session
+from pipeline.render import Lighting, Renderer
+from simulator.optics import OpticsConfig, SceneMesh, ScannerOptics
 from simulator.sessions import SessionTruth, write_simulated_session
 
 FACE_MARGIN_MM = 8.0
@@ -86,41 +88,74 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     red = result.report["figures"]["reduce"]
     out["reduction"] = {k: red[k] for k in ("vertices_in", "vertices_out", "reduction", "rms_mm", "hausdorff_mm",
                                             "border_moved_max_mm") if k in red}
-    out["texture"] = texture_psnr(result, truth)
+    out["texture"] = texture_psnr(result, truth, session_root)
     return out
 
 
-def texture_psnr(result: ReconResult, truth: SessionTruth) -> dict[str, Any]:
-    """PSNR of the textured model against the true textured head, both rendered unlit from every view's
-    camera, over the face region both cover; one least-squares gain per channel first (absolute
-    exposure is not recoverable from the images), so the figure measures texture placement and blending."""
+def ground_truth_rgb(truth: SessionTruth, session_root: Path) -> dict[str, np.ndarray]:
+    """The simulator's noise-free RGB of every view: its own camera model (lighting, pixel aperture,
+    exposure) with exposure jitter and read noise off, on the true surface at the true pose."""
+    s = read_session(session_root)
+    optics = ScannerOptics(OpticsConfig(noise_sigma_mm=0.0, spikes=False, rgb_exposure_jitter=0.0,
+                                        rgb_read_noise=0.0))
+    mesh = SceneMesh("truth", truth.vertices_head, truth.faces, truth.uv, truth.albedo, truth.T_model_from_head)
+    out = {}
+    try:
+        for vid, vt in truth.views.items():
+            rec = s.view(vid)
+            out[vid] = optics.scan(mesh, vt.T_scanner_from_head, vt.K_range, rec.scan_settings,
+                                   np.random.default_rng(0)).rgb
+    finally:
+        optics.close()
+    return out
+
+
+def _fit_psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> tuple[float, list[float]]:
+    """PSNR after one least-squares gain per channel (absolute exposure is not recoverable)."""
+    a = img[mask].astype(np.float64)
+    b = ref[mask].astype(np.float64)
+    g = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+    fitted = np.clip(img.astype(np.float64) * g, 0, 255).astype(np.uint8)
+    return ev.psnr(fitted, ref, mask), [float(x) for x in g]
+
+
+def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -> dict[str, Any]:
+    """Texture against the truth, per view camera, over the face region:
+
+    - psnr_albedo_db: the model rendered unlit vs the true head rendered unlit with its albedo;
+    - psnr_lit_db: the model rendered with the capture lighting vs the simulator's noise-free image.
+    One gain per channel is fitted first (the texture's absolute exposure is the reference view's,
+    which carries that capture's exposure jitter)."""
     m = result.model
-    K = next(iter(truth.views.values())).K_range.rgb()
+    gt = ground_truth_rgb(truth, session_root)
+    tcfg = ReconConfig().texture
+    lighting = Lighting(ambient=tcfg.ambient, lights=tcfg.lights, specular=0.05, shininess=25.0)
+    uv_gl = np.stack([m.uv[:, 0], 1.0 - m.uv[:, 1]], axis=1)
+    uv_true = truth.uv
     out: dict[str, Any] = {}
-    for vid, vt in truth.views.items():
-        name = vid.rsplit("-", 1)[0]
-        T_s_m = invert(result.registration.T_final[name])
-        img, cov = ev.render_textured(m.vertices, m.faces, m.uv, m.texture, K, T_s_m)
-        uv_true = np.stack([truth.uv[:, 0], 1.0 - truth.uv[:, 1]], axis=1)  # head uv: v = 0 first row
-        ref, cov_t = ev.render_textured(truth.vertices_head, truth.faces, uv_true, truth.albedo, K,
-                                        vt.T_scanner_from_head)
-        # face region of the true head seen in this view
-        from pipeline.render import Renderer
-        ren = Renderer(400, 400)
-        try:
+    ren = Renderer(400, 400)
+    try:
+        for vid, vt in truth.views.items():
+            name = vid.rsplit("-", 1)[0]
+            K = vt.K_range.rgb()
+            T_s_m = invert(result.registration.T_final[name])
+            ours = ren.render(m.vertices, m.faces, K, T_cam_from_mesh=T_s_m, uv=uv_gl, texture=m.texture,
+                              outputs=("color", "tri_id"))
+            ours_lit = ren.render(m.vertices, m.faces, K, T_cam_from_mesh=T_s_m, uv=uv_gl, texture=m.texture,
+                                  lighting=lighting, outputs=("color",))
+            true_alb = ren.render(truth.vertices_head, truth.faces, K, T_cam_from_mesh=vt.T_scanner_from_head,
+                                  uv=uv_true, texture=truth.albedo, outputs=("color",))
             fr = ren.render(truth.vertices_head, truth.faces, K, T_cam_from_mesh=vt.T_scanner_from_head,
                             colors=face_region(truth, truth.vertices_head)[:, None].repeat(3, 1).astype(float),
                             outputs=("albedo",))
-        finally:
-            ren.release()
-        assert fr.albedo is not None
-        mask = cov & cov_t & (fr.albedo[..., 0] > 128)
-        a = img[mask].astype(np.float64)
-        b = ref[mask].astype(np.float64)
-        g = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
-        fitted = np.clip(img.astype(np.float64) * g, 0, 255).astype(np.uint8)
-        out[name] = {"psnr_db": ev.psnr(fitted, ref, mask), "psnr_raw_db": ev.psnr(img, ref, mask),
-                     "gain": [float(x) for x in g], "pixels": int(mask.sum())}
+            assert ours.color is not None and ours.tri_id is not None and ours_lit.color is not None
+            assert true_alb.color is not None and fr.albedo is not None
+            mask = (ours.tri_id >= 0) & (fr.albedo[..., 0] > 128)
+            p_alb, g_alb = _fit_psnr(ours.color, true_alb.color, mask)
+            p_lit, _ = _fit_psnr(ours_lit.color, gt[vid], mask)
+            out[name] = {"psnr_albedo_db": p_alb, "psnr_lit_db": p_lit, "gain": g_alb, "pixels": int(mask.sum())}
+    finally:
+        ren.release()
     out["triangles_untextured"] = result.report["figures"]["texture"]["triangles_untextured"]
     return out
 
@@ -194,8 +229,10 @@ def main() -> None:
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
         "border_moved_mm_max": worst(["reduction", "border_moved_max_mm"]),
-        "texture_psnr_db_min": float(min(v["psnr_db"] for s in subs for k, v in s["texture"].items()
-                                         if isinstance(v, dict))),
+        "texture_psnr_albedo_db_min": float(min(v["psnr_albedo_db"] for s in subs
+                                                for v in s["texture"].values() if isinstance(v, dict))),
+        "texture_psnr_lit_db_min": float(min(v["psnr_lit_db"] for s in subs
+                                             for v in s["texture"].values() if isinstance(v, dict))),
         "untextured_triangles_max": worst(["texture", "triangles_untextured"]),
         "wall_s_max": worst(["wall_s"]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
