@@ -25,6 +25,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import moderngl
 import numpy as np
@@ -130,15 +131,74 @@ class Lighting:
             raise ValueError(f"at most {MAX_LIGHTS} lights are supported, got {len(self.lights)}")
 
 
-@dataclass
 class RenderResult:
-    """Per-pixel outputs of one render; entries not requested are None (see module docstring)."""
+    """Per-pixel outputs of one render (see the module docstring); entries not requested are None.
 
-    color: NDArray[np.uint8] | None = None
-    albedo: NDArray[np.uint8] | None = None
-    depth_mm: F32 | None = None
-    tri_id: NDArray[np.int32] | None = None
-    normal: F32 | None = None
+    Outputs are decoded from the read-back buffers on first access; :meth:`sample` decodes only a
+    sub-grid, which is much cheaper when a caller needs a few pixels of a large image.
+    """
+
+    def __init__(self, raw: dict[str, bytes], width: int, height: int, background: tuple[int, int, int],
+                 requested: Sequence[str]) -> None:
+        self._raw = raw                      # always holds "tri_id": the coverage mask of every output
+        self._shape = (height, width)
+        self._background = background
+        self._requested = set(requested)
+        self._cache: dict[str, NDArray[Any]] = {}
+
+    def _decode(self, name: str, rows: slice, cols: slice) -> NDArray[Any]:
+        h, w = self._shape
+        tri = np.frombuffer(self._raw["tri_id"], np.int32).reshape(h, w)[rows, cols] - 1
+        bg = tri < 0
+        if name == "tri_id":
+            return tri
+        buf = self._raw[name]
+        if name in ("color", "albedo"):
+            c = np.frombuffer(buf, np.uint8).reshape(h, w, 4)[rows, cols, :3].copy()
+            if name == "color" and self._background != (0, 0, 0):
+                c[bg] = self._background
+            return c
+        if name == "depth":
+            z = np.frombuffer(buf, np.float32).reshape(h, w)[rows, cols].copy()
+            z[bg] = np.nan
+            return z
+        # Unit length from the shader, to half-float precision (~1e-3).
+        n = np.frombuffer(buf, np.float16).reshape(h, w, 4)[rows, cols, :3].astype(np.float32)
+        n[bg] = np.nan
+        return n
+
+    def _get(self, name: str) -> NDArray[Any] | None:
+        if name not in self._requested:
+            return None
+        if name not in self._cache:
+            self._cache[name] = self._decode(name, slice(None), slice(None))
+        return self._cache[name]
+
+    def sample(self, name: str, rows: slice = slice(None), cols: slice = slice(None)) -> NDArray[Any]:
+        """Decode output ``name`` ("color", "albedo", "depth", "tri_id", "normal") at rows × cols only."""
+        if name not in self._requested:
+            raise ValueError(f"output {name!r} was not rendered; request it in outputs=")
+        return self._decode(name, rows, cols)
+
+    @property
+    def color(self) -> NDArray[np.uint8] | None:
+        return self._get("color")
+
+    @property
+    def albedo(self) -> NDArray[np.uint8] | None:
+        return self._get("albedo")
+
+    @property
+    def depth_mm(self) -> F32 | None:
+        return self._get("depth")
+
+    @property
+    def tri_id(self) -> NDArray[np.int32] | None:
+        return self._get("tri_id")
+
+    @property
+    def normal(self) -> F32 | None:
+        return self._get("normal")
 
 
 @dataclass(eq=False)
@@ -354,28 +414,7 @@ class Renderer:
                 mesh._vao.render(moderngl.TRIANGLES)
                 # tri_id is always read: it is the coverage mask for the other outputs.
                 raw = {k: self._targets[k].read() for k in {*outputs, "tri_id"}}
-        tri = np.frombuffer(raw["tri_id"], np.int32).reshape(h, w) - 1
-        bg = tri < 0
-        res = RenderResult()
-        if "tri_id" in outputs:
-            res.tri_id = tri
-        if "color" in outputs:
-            c = np.frombuffer(raw["color"], np.uint8).reshape(h, w, 4)[:, :, :3].copy()
-            if background != (0, 0, 0):
-                c[bg] = background
-            res.color = c
-        if "albedo" in outputs:
-            res.albedo = np.frombuffer(raw["albedo"], np.uint8).reshape(h, w, 4)[:, :, :3].copy()
-        if "depth" in outputs:
-            z = np.frombuffer(raw["depth"], np.float32).reshape(h, w).copy()
-            z[bg] = np.nan
-            res.depth_mm = z
-        if "normal" in outputs:
-            # Unit length from the shader, to half-float precision (~1e-3).
-            nrm = np.frombuffer(raw["normal"], np.float16).reshape(h, w, 4)[:, :, :3].astype(np.float32)
-            nrm[bg] = np.nan
-            res.normal = nrm
-        return res
+        return RenderResult(raw, w, h, background, outputs)
 
     def render(self, vertices: NDArray[np.floating], faces: NDArray[np.integer], K: Intrinsics, *,
                T_cam_from_mesh: F64 | None = None,

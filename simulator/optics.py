@@ -35,6 +35,7 @@ F64 = NDArray[np.float64]
 
 SCALE_MM = 1.0 / 64.0
 SAMPLES = 2 * RANGE_SIZE + 1            # 401 camera samples per axis
+LASER_SAMPLES = 301                     # shadow-map size: about one range pixel per sample
 RGB_PIXELS = RGB_SIZE * RGB_SIZE
 
 # Reasons a range sample is missing (SimCapture.truth.missing_reason).
@@ -111,15 +112,16 @@ class ScannerOptics:
     def __init__(self, config: OpticsConfig | None = None) -> None:
         self.config = config or OpticsConfig()
         self.renderer = Renderer(SAMPLES, SAMPLES)
-        self._meshes: dict[int, GpuMesh] = {}
+        self.laser_renderer = Renderer(LASER_SAMPLES, LASER_SAMPLES)
+        self._meshes: dict[tuple[int, int], GpuMesh] = {}
         self._noise: NDArray[np.float32] | None = None
 
-    def upload(self, mesh: SceneMesh) -> GpuMesh:
-        """Upload (once) and return the GPU copy of a scene mesh."""
-        key = id(mesh)
+    def upload(self, mesh: SceneMesh, renderer: Renderer | None = None) -> GpuMesh:
+        """Upload (once per renderer) and return the GPU copy of a scene mesh."""
+        r = renderer or self.renderer
+        key = (id(mesh), id(r))
         if key not in self._meshes:
-            self._meshes[key] = self.renderer.upload_mesh(mesh.vertices, mesh.faces, uv=mesh.uv,
-                                                          texture=mesh.texture)
+            self._meshes[key] = r.upload_mesh(mesh.vertices, mesh.faces, uv=mesh.uv, texture=mesh.texture)
         return self._meshes[key]
 
     def _noise_bank(self) -> NDArray[np.float32]:
@@ -133,6 +135,7 @@ class ScannerOptics:
 
     def close(self) -> None:
         self.renderer.release()
+        self.laser_renderer.release()
         self._meshes.clear()
 
     def scan(self, mesh: SceneMesh, T_scanner_from_object: F64, K_range: Intrinsics,
@@ -160,22 +163,22 @@ class ScannerOptics:
                                  outputs=("color", "albedo", "depth", "normal"))
         t["camera_pass"] = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
-        assert cam.depth_mm is not None and cam.normal is not None and cam.albedo is not None
-        assert cam.color is not None
+        assert cam.depth_mm is not None and cam.color is not None
         depth401 = cam.depth_mm
         z = depth401[1::2, 1::2].copy()
-        normal = cam.normal[1::2, 1::2]
-        albedo_red = cam.albedo[1::2, 1::2, 0].astype(np.float32) / 255.0
+        odd = slice(1, None, 2)                     # the 401-sample grid at range-pixel centres
+        normal = cam.sample("normal", odd, odd)
+        albedo_red = cam.sample("albedo", odd, odd)[:, :, 0].astype(np.float32) / 255.0
         if sweep_poses:
             z, normal, albedo_red = self._sweep(gpu, K401, sweep_poses, z, normal, albedo_red)
-        t["sweep_passes"] = (time.perf_counter() - t1) * 1e3
+        t["camera_decode_and_sweep"] = (time.perf_counter() - t1) * 1e3
 
         # Laser shadow map from the mirror.
         t1 = time.perf_counter()
         T_laser_from_scanner = laser_pose(cfg)
-        K_laser = Intrinsics.for_field_of_view(min(s["fov_deg"] + 6.0, 60.0), SAMPLES)
+        K_laser = Intrinsics.for_field_of_view(min(s["fov_deg"] + 6.0, 66.0), LASER_SAMPLES)
         T_lo = T_laser_from_scanner @ (sweep_poses[-1] if sweep_poses else T_scanner_from_object)
-        las = self.renderer.draw(gpu, K_laser, T_cam_from_mesh=T_lo, outputs=("depth",))
+        las = self.laser_renderer.draw(self.upload(mesh, self.laser_renderer), K_laser, T_cam_from_mesh=T_lo, outputs=("depth",))
         assert las.depth_mm is not None
         t["laser_pass"] = (time.perf_counter() - t1) * 1e3
 
@@ -201,8 +204,8 @@ class ScannerOptics:
         PL = apply(T_laser_from_scanner, Pf)
         ul = K_laser.fx * PL[:, 0] / PL[:, 2] + K_laser.cx
         vl = K_laser.fy * PL[:, 1] / PL[:, 2] + K_laser.cy
-        iu = np.clip(np.rint(ul).astype(int), 0, SAMPLES - 1)
-        iv = np.clip(np.rint(vl).astype(int), 0, SAMPLES - 1)
+        iu = np.clip(np.rint(ul).astype(int), 0, LASER_SAMPLES - 1)
+        iv = np.clip(np.rint(vl).astype(int), 0, LASER_SAMPLES - 1)
         dl = las.depth_mm[iv, iu].astype(np.float64)
         px_mm = PL[:, 2] / K_laser.fx
         tan_l = np.sqrt(np.maximum(1.0 - cos_las ** 2, 0.0)) / np.maximum(np.abs(cos_las), 0.05)
@@ -257,10 +260,10 @@ class ScannerOptics:
         z, normal, albedo_red = z.copy(), normal.copy(), albedo_red.copy()
         for cols, T in zip(bands, poses, strict=True):
             res = self.renderer.draw(gpu, K401, T_cam_from_mesh=T, outputs=("albedo", "depth", "normal"))
-            assert res.depth_mm is not None and res.normal is not None and res.albedo is not None
-            z[:, cols] = res.depth_mm[1::2, 1::2][:, cols]
-            normal[:, cols] = res.normal[1::2, 1::2][:, cols]
-            albedo_red[:, cols] = res.albedo[1::2, 1::2, 0][:, cols].astype(np.float32) / 255.0
+            odd = slice(1, None, 2)
+            z[:, cols] = res.sample("depth", odd, odd)[:, cols]
+            normal[:, cols] = res.sample("normal", odd, odd)[:, cols]
+            albedo_red[:, cols] = res.sample("albedo", odd, odd)[:, cols, 0].astype(np.float32) / 255.0
         return z, normal, albedo_red
 
 
