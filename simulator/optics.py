@@ -178,7 +178,8 @@ class ScannerOptics:
         T_laser_from_scanner = laser_pose(cfg)
         K_laser = Intrinsics.for_field_of_view(min(s["fov_deg"] + 6.0, 66.0), LASER_SAMPLES)
         T_lo = T_laser_from_scanner @ (sweep_poses[-1] if sweep_poses else T_scanner_from_object)
-        las = self.laser_renderer.draw(self.upload(mesh, self.laser_renderer), K_laser, T_cam_from_mesh=T_lo, outputs=("depth",))
+        las = self.laser_renderer.draw(self.upload(mesh, self.laser_renderer), K_laser, T_cam_from_mesh=T_lo,
+                                       outputs=("depth",))
         assert las.depth_mm is not None
         t["laser_pass"] = (time.perf_counter() - t1) * 1e3
 
