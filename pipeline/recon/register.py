@@ -35,7 +35,7 @@ class RegistrationConfig:
 
     reference: str = "front"
     min_landmarks: int = 3
-    collinear_ratio: float = 0.02
+    collinear_ratio: float = 0.05
     max_landmark_rms_mm: float = 6.0
     landmark_reject_mm: float = 2.5
     min_landmark_confidence: float = 0.35
@@ -161,6 +161,9 @@ def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDAr
     best_score = (-1, 0.0)
     for i, j, k in combinations(range(n), 3):
         sel = [i, j, k]
+        sv = np.linalg.svd(dst[sel] - dst[sel].mean(0), compute_uv=False)
+        if sv[0] <= 1e-9 or sv[1] / sv[0] < 0.1:
+            continue  # a near-collinear triplet fixes no rotation about its line
         e = np.linalg.norm(apply(kabsch(src[sel], dst[sel]), src) - dst, axis=1)
         inl = e < tol_mm
         score = (int(inl.sum()), -float(np.sum(np.minimum(e, tol_mm) ** 2)))
@@ -205,6 +208,7 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         dropped = [k for k, b in zip(common, bad, strict=True) if b]
         common = [k for k, b in zip(common, bad, strict=True) if not b]
         src, dst = src[~bad], dst[~bad]
+        _check_spread(v, common, dst, config.collinear_ratio)
         M, info = powell_landmarks(src, dst)
         K = kabsch(src, dst)
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))

@@ -30,7 +30,8 @@ def _heat(x: F64) -> F64:
     return np.clip(np.concatenate([1.5 * x, 1.0 - np.abs(2 * x - 1.0), 1.5 * (1 - x)], axis=1), 0.0, 1.0)
 
 
-def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics) -> None:
+def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics,
+                    capture_light: Lighting | None = None) -> None:
     """Render the stage images into out/report_images and write out/report.md."""
     img_dir = out / "report_images"
     img_dir.mkdir(exist_ok=True)
@@ -89,11 +90,11 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
         assert r.color is not None
         files["reduced"] = "report_images/reduced.png"
         _png(out / files["reduced"], r.color)
-        # 7: textured model from every camera (unlit albedo)
+        # 7: textured model from every camera, relit by the capture lighting
         uv_gl = np.stack([fmod.uv[:, 0], 1.0 - fmod.uv[:, 1]], axis=1)
         for n, T in cam.items():
             r = ren.render(fmod.vertices, fmod.faces, Kr, T_cam_from_mesh=T, uv=uv_gl, texture=fmod.texture,
-                           outputs=("color",), background=(255, 255, 255))
+                           lighting=capture_light, outputs=("color",), background=(255, 255, 255))
             assert r.color is not None
             files[f"textured_{n}"] = f"report_images/textured_{n}.png"
             _png(out / files[f"textured_{n}"], r.color)

@@ -159,6 +159,7 @@ class ReconResult:
     registration: Registration
     meshes: dict[str, RangeMesh]
     spike_masks: dict[str, NDArray[np.bool_]]
+    spike_excluded: dict[str, NDArray[np.bool_]]
     full_mesh: FullMesh
     grid_edit: EditResult
     texture: TextureResult
@@ -199,6 +200,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     meshes: dict[str, RangeMesh] = {}
     spike_keys: dict[str, str] = {}
     spike_masks: dict[str, NDArray[np.bool_]] = {}
+    spike_excluded: dict[str, NDArray[np.bool_]] = {}
     figures["range_mesh"], figures["spikes"] = {}, {}
     for v in views:
         rm, k1, _ = timed("range_mesh", lambda v=v: cache.run(
@@ -208,6 +210,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
             f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1}, lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes)))
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
+        spike_excluded[v.name] = sr.excluded
         figures["range_mesh"][v.name] = {"samples": int(np.isfinite(v.range_mm).sum()), "triangles": len(rm.faces)}
         figures["spikes"][v.name] = {"removed": int(sr.removed.sum()), "refilled": sr.refilled, "deleted": sr.deleted}
     # 3. registration
@@ -258,7 +261,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
                           "views": {v.name: v.view_id for v in views}},
               "figures": figures, "times_s": times, "provenance": cache.provenance,
               "poses_model_from_scanner": {n: T.tolist() for n, T in reg.T_final.items()}}
-    result = ReconResult(out, model, report, reg, meshes, spike_masks, fm, er, tr)
+    result = ReconResult(out, model, report, reg, meshes, spike_masks, spike_excluded, fm, er, tr)
     timed("outputs", lambda: _write_outputs(out, result, imgs, K, cfg, t_start))
     return result
 
@@ -290,6 +293,7 @@ def model_landmarks(reg: Registration, vertices: F64, faces: NDArray[np.int64], 
 def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics,
                    cfg: ReconConfig, t_start: float) -> None:
     from pipeline.recon.report import write_report_md
+    from pipeline.render import Lighting
 
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
     try:
@@ -299,7 +303,8 @@ def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Int
         (tmp / "face.glb").write_bytes(glb_bytes(m))
         if cfg.report_images:
             t0 = time.perf_counter()
-            write_report_md(tmp, result, imgs, K)
+            light = Lighting(ambient=cfg.texture.ambient, lights=cfg.texture.lights) if cfg.texture.delight else None
+            write_report_md(tmp, result, imgs, K, light)
             result.report["times_s"]["report_images"] = time.perf_counter() - t0
         result.report["times_s"]["total"] = time.perf_counter() - t_start
         (tmp / "report.json").write_text(json.dumps(result.report, indent=1, default=_json_default) + "\n")

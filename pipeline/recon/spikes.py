@@ -34,6 +34,8 @@ class SpikeConfig:
     start_scale_mm: float = 1e6
     low_confidence: float = 0.25
     low_confidence_factor: float = 1.0
+    min_cos: float = 0.3
+    cos_power: float = 0.5
 
 
 @dataclass
@@ -42,6 +44,7 @@ class SpikeResult:
     removed: NDArray[np.bool_]  # (H, W) samples judged spikes
     refilled: int
     deleted: int
+    excluded: NDArray[np.bool_]  # (H, W) other samples in no triangle of the output (not surface)
 
 
 def _shift(a: F64, dv: int, du: int, fill: float = np.nan) -> F64:
@@ -132,6 +135,9 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     valid = np.isfinite(z)
     flagged = np.zeros_like(valid)
     sigma = 0.15
+    in_mesh = mesh.confidence > 0
+    ray = pts / np.linalg.norm(pts, axis=-1, keepdims=True)
+    cos_inc = np.nan_to_num(np.abs(np.sum(mesh.normals * ray, axis=-1)), nan=1.0)
     pred, rms, support = z, np.full(z.shape, np.nan), np.zeros(z.shape, dtype=np.int64)
     nn = np.full(z.shape, np.inf)
     for k in range(config.passes):
@@ -153,12 +159,17 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
         thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, np.nan_to_num(local, posinf=0.0)))
         # next to holes and at grazing incidence the quadratic fit itself is least reliable
         thr = thr * np.where(mesh.confidence < config.low_confidence, config.low_confidence_factor, 1.0)
-        flagged = fit_ok & (np.abs(z - pred) > thr) & (nn > config.neighbour_factor * thr)
+        # judged off the surface, not along the ray: a grazing ray's depth error is mostly along it
+        thr = thr / np.maximum(cos_inc, config.min_cos) ** config.cos_power
+        # samples in no triangle (silhouettes, islands of one) are not part of the surface: not judged
+        flagged = fit_ok & in_mesh & (np.abs(z - pred) > thr) & (nn > config.neighbour_factor * thr)
     # too few neighbours for a surface fit (hole borders, silhouettes): judge against the 3×3 median
     # and delete rather than refill
     med = _median3(np.where(valid & ~flagged, z, np.nan))
-    lonely = valid & ~flagged & (support < config.min_support) & (np.abs(z - med) > 2 * config.min_mm)
-    refill = flagged.copy()
+    lonely = valid & in_mesh & ~flagged & (support < config.min_support) & (np.abs(z - med) > 2 * config.min_mm)
+    # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
+    refill = flagged & (np.abs(pred - med) <= np.maximum(thr, 2 * config.min_mm))
+    lonely |= flagged & ~refill
     flagged |= lonely
     new = pts.copy()
     new[lonely] = np.nan
@@ -172,5 +183,6 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     den = ndimage.uniform_filter(ok.astype(np.float64), 5)
     with np.errstate(invalid="ignore", divide="ignore"):
         noise = np.where(den > 0, num / den, np.nan)
-    return SpikeResult(mesh=mesh_from_points(new, mesh_config, noise), removed=flagged,
-                       refilled=int(refill.sum()), deleted=int(lonely.sum()))
+    out = mesh_from_points(new, mesh_config, noise)
+    return SpikeResult(mesh=out, removed=flagged, refilled=int(refill.sum()), deleted=int(lonely.sum()),
+                       excluded=valid & ~flagged & (out.confidence == 0))

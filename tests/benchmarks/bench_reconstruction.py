@@ -22,9 +22,9 @@ import numpy as np
 from pipeline.geometry import apply, invert
 from pipeline.recon import evaluate as ev
 from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
-from pipeline.session_format import read_session
 from pipeline.render import Lighting, Renderer
-from simulator.optics import OpticsConfig, SceneMesh, ScannerOptics
+from pipeline.session_format import read_session
+from simulator.optics import OpticsConfig, ScannerOptics, SceneMesh
 from simulator.sessions import SessionTruth, write_simulated_session
 
 FACE_MARGIN_MM = 8.0
@@ -77,10 +77,11 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     for vid, vt in truth.views.items():
         name = vid.rsplit("-", 1)[0]
         removed = result.spike_masks[name]
+        gone = removed | result.spike_excluded[name]
         rng = s.load_range_mm(s.view(vid))
         present = np.isfinite(rng)
         inj += int((vt.spike_mask & present).sum())
-        det += int((vt.spike_mask & present & removed).sum())
+        det += int((vt.spike_mask & present & gone).sum())
         good += int((~vt.spike_mask & present).sum())
         good_rm += int((~vt.spike_mask & present & removed).sum())
     out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),

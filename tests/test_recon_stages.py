@@ -1,0 +1,174 @@
+"""Each reconstruction stage as a pure function on analytic data (planes, spheres, bowls)."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.face_model import FaceModel
+from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
+from pipeline.recon import cache
+from pipeline.recon.edit import boundary_components, close_small_loops, fair_fill
+from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
+from pipeline.recon.metrics import MeshDistance
+from pipeline.recon.outputs import glb_bytes
+from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
+from pipeline.recon.reduce import ReduceConfig, reduce_mesh, reduction_error
+from pipeline.recon.register import kabsch, powell_landmarks, rotation_angle_deg
+from pipeline.recon.run import ConfigError, config_from_dict
+from pipeline.recon.spikes import SpikeConfig, remove_spikes
+
+K = Intrinsics.for_field_of_view(17.0)
+
+
+def sphere_depth(radius: float = 90.0, centre_z: float = 1000.0) -> np.ndarray:
+    v, u = np.mgrid[0:200, 0:200].astype(float)
+    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    c = np.array([0.0, 0.0, centre_z])
+    b = d @ c
+    disc = b * b - (c @ c - radius * radius)
+    with np.errstate(invalid="ignore"):
+        t = b - np.sqrt(np.where(disc > 0, disc, np.nan))
+    return t * d[..., 2]
+
+
+def test_range_mesh_does_not_bridge_a_depth_jump() -> None:
+    z = np.full((200, 200), 900.0)
+    z[:, 100:] = 960.0  # a 60 mm step between columns 99 and 100
+    z[50:60, 50:60] = np.nan
+    m = range_to_mesh(z, K, RangeMeshConfig())
+    cols = np.arange(200 * 200).reshape(200, 200) % 200
+    fc = cols.ravel()[m.faces]
+    assert not np.any((fc.min(1) <= 99) & (fc.max(1) >= 100))
+    assert len(m.faces) > 2 * 190 * 190 - 400
+    # normals face the scanner, confidence is zero on the hole and grows away from it
+    assert np.nanmax(m.normals[:, :95, 2]) < -0.99
+    assert m.confidence[55, 55] == 0.0 and m.confidence[55, 49] < m.confidence[55, 40]
+
+
+def test_spikes_removed_on_a_sphere() -> None:
+    rng = np.random.default_rng(3)
+    z = sphere_depth()
+    zn = z + rng.normal(0, 0.1, z.shape)
+    spikes = (rng.random(z.shape) < 0.01) & np.isfinite(z)
+    zn[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * rng.uniform(1.5, 6.0, spikes.sum())
+    r = remove_spikes(range_to_mesh(zn, K, RangeMeshConfig()), RangeMeshConfig(), SpikeConfig())
+    good = np.isfinite(z) & ~spikes
+    assert ((r.removed | r.excluded) & spikes).sum() / spikes.sum() >= 0.99
+    assert (r.removed & good).sum() / good.sum() < 0.01
+    fixed = np.isfinite(r.mesh.points[..., 2]) & spikes & r.removed
+    assert np.sqrt(np.mean((r.mesh.points[..., 2][fixed] - z[fixed]) ** 2)) < 0.2  # refilled on the surface
+
+
+def test_powell_matches_closed_form() -> None:
+    rng = np.random.default_rng(0)
+    src = rng.normal(scale=40.0, size=(9, 3))
+    T = homogeneous(rot_y(7.0) @ homogeneous(np.eye(3), np.zeros(3))[:3, :3], np.array([3.0, -2.0, 5.0]))
+    dst = apply(T, src) + rng.normal(scale=0.5, size=src.shape)
+    M, info = powell_landmarks(src, dst)
+    Kb = kabsch(src, dst)
+    assert info["converged"]
+    assert rotation_angle_deg(M[:3, :3] @ Kb[:3, :3].T) < 1e-3
+    assert np.abs(M[:3, 3] - Kb[:3, 3]).max() < 1e-2
+    assert rotation_angle_deg(M[:3, :3] @ T[:3, :3].T) < 0.5
+
+
+def test_fair_fill_follows_curvature() -> None:
+    y, x = np.mgrid[-40:41, -40:41].astype(float)
+    r = 100.0 + 0.01 * (x * x + 2 * y * y)  # a curved bowl, radius in mm
+    hole = x * x + y * y < 12**2
+    filled = fair_fill(np.where(hole, np.nan, r), hole)
+    assert np.abs(filled[hole] - r[hole]).max() < 0.05
+
+
+def test_grid_mesh_and_small_loops() -> None:
+    from pipeline.recon.merge import SphereGrid
+    rad = np.full((40, 60), 100.0)
+    rad[20, 30] = np.nan
+    g = SphereGrid(np.zeros(3), -0.3, 0.2, 0.01, rad, np.ones_like(rad), np.zeros(rad.shape, bool))
+    v, f, _ = grid_mesh(g)
+    assert len(boundary_components(f, len(v))) == 2
+    v2, f2, n = close_small_loops(v, f)
+    assert n == 1 and len(boundary_components(f2, len(v2))) == 1
+    # new triangles face outwards like the rest
+    nrm = np.cross(v2[f2[:, 1]] - v2[f2[:, 0]], v2[f2[:, 2]] - v2[f2[:, 0]])
+    assert np.all(np.sum(nrm * v2[f2].mean(1), axis=1) > 0)
+
+
+def test_merge_two_views_of_a_sphere_is_one_layer() -> None:
+    rng = np.random.default_rng(1)
+    cfg = RangeMeshConfig()
+    z = sphere_depth()
+    meshes, poses = {}, {}
+    for name, ang in (("front", 0.0), ("right45", 30.0)):
+        # the same sphere seen from a rotated scanner: sphere centred on the axis at 1000 mm
+        meshes[name] = range_to_mesh(z + rng.normal(0, 0.05, z.shape), K, cfg)
+        T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+            rot_y(ang), np.zeros(3))
+        poses[name] = np.linalg.inv(T_s_m)
+    mr = merge_views(meshes, poses, MergeConfig(centre_back_mm=70.0))
+    v, f, _ = grid_mesh(mr.grid)
+    d = np.abs(np.linalg.norm(v, axis=1) - 90.0)
+    assert np.sqrt(np.mean(d**2)) < 0.05 and d.max() < 0.5
+    assert mr.report["cells_by_view_count"]["2"] > 1000
+
+
+def test_reduction_keeps_shape_and_border() -> None:
+    y, x = np.mgrid[-50:51, -50:51].astype(float)
+    zz = 5.0 * np.exp(-(x * x + y * y) / 200.0)
+    v = np.stack([x.ravel(), y.ravel(), zz.ravel()], 1)
+    idx = np.arange(101 * 101).reshape(101, 101)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    f = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    r = reduce_mesh(v, f, ReduceConfig(reduction=0.7))
+    assert abs(r.report["reduction"] - 0.7) < 0.02
+    e = reduction_error(v, f, r.vertices, r.faces)
+    assert e["rms_mm"] < 0.1 and e["border_moved_max_mm"] == 0.0
+    # adaptive: the curved bump keeps smaller triangles than the flat surround
+    tri = r.vertices[r.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rc = np.linalg.norm(tri.mean(1)[:, :2], axis=1)
+    assert area[rc < 12].mean() < 0.5 * area[(rc > 30) & (rc < 45)].mean()
+
+
+def test_mesh_distance_exact_on_a_triangle() -> None:
+    md = MeshDistance(np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0]]), np.array([[0, 1, 2]]))
+    d = md.distance(np.array([[2.0, 2, 3], [-3.0, -4, 0], [6.0, 6, 0]]))
+    np.testing.assert_allclose(d, [3.0, 5.0, np.sqrt(2.0)], atol=1e-9)
+
+
+def test_cache_key_and_round_trip(tmp_path: Path) -> None:
+    k1 = cache.stage_key("merge", MergeConfig(), {"registration": "abc"})
+    assert k1 == cache.stage_key("merge", MergeConfig(), {"registration": "abc"})
+    assert k1 != cache.stage_key("merge", MergeConfig(spacing_mm=0.9), {"registration": "abc"})
+    assert k1 != cache.stage_key("merge", MergeConfig(), {"registration": "abd"})
+    m = range_to_mesh(sphere_depth(), K, RangeMeshConfig())
+    cache.save(tmp_path / "x.npz", m)
+    back = cache.load(tmp_path / "x.npz")
+    np.testing.assert_array_equal(back.faces, m.faces)
+    np.testing.assert_array_equal(np.isnan(back.points), np.isnan(m.points))
+
+
+def test_config_errors_name_the_parameter() -> None:
+    assert config_from_dict({"reduce": {"reduction": 0.6}}).reduce.reduction == 0.6
+    with pytest.raises(ConfigError, match="unknown config section 'reduc'"):
+        config_from_dict({"reduc": {}})
+    with pytest.raises(ConfigError, match="reduce.reduction must be a float"):
+        config_from_dict({"reduce": {"reduction": "lots"}})
+
+
+def test_glb_is_valid_binary_gltf() -> None:
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    m = FaceModel(v, np.array([[0, 1, 2]]), np.array([[0.0, 0], [1, 0], [0, 1]]), np.zeros((4, 4, 3), np.uint8))
+    data = glb_bytes(m)
+    magic, version, total = struct.unpack("<III", data[:12])
+    assert magic == 0x46546C67 and version == 2 and total == len(data)
+    n, kind = struct.unpack("<II", data[12:20])
+    doc = json.loads(data[20:20 + n])
+    assert kind == 0x4E4F534A and doc["nodes"][0]["scale"] == [0.001] * 3
+    assert doc["images"][0]["mimeType"] == "image/png" and doc["accessors"][0]["count"] == 3
