@@ -143,6 +143,7 @@ def test_landmark_on_missing_range_is_not_used() -> None:
     m = range_to_mesh(z, K, RangeMeshConfig())
     lms = {"front": {"a": (201.0, 201.0), "b": (50.0, 50.0), "c": (300.0, 60.0)},
            "left45": {"a": (201.0, 201.0), "b": (50.0, 50.0), "c": (300.0, 60.0)}}
-    with pytest.raises(LandmarkError, match=r"view left45: only 2 usable landmark\(s\).*no reliable range data under a"):
+    msg = r"view left45: only 2 usable landmark\(s\).*no reliable range data under a"
+    with pytest.raises(LandmarkError, match=msg):
         register_landmarks({"front": m, "left45": m}, lms, {"front": np.eye(4), "left45": np.eye(4)},
                            RegistrationConfig())
