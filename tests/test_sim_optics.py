@@ -337,3 +337,52 @@ def test_table_angle_may_change_while_capturing(world: SimWorld) -> None:
         stop.set()
         th.join()
     assert all(a in angles for a in got)
+
+
+def test_every_visible_landmark_projects_onto_its_marker_in_the_rgb_frame(head: HeadModel) -> None:
+    # Paint a black disc in a white ring into the texture at each landmark's own uv (from the
+    # triangle it lies on), scan the marked head, and find each disc in the simulated RGB frame.
+    tex = head.albedo.copy()
+    th, tw = tex.shape[:2]
+    yy, xx = np.mgrid[0:th, 0:tw]
+    for name, p in head.landmarks.items():
+        f = head.faces[head.landmark_faces[name]]
+        a, b, c = head.vertices[f]
+        m = np.stack([b - a, c - a], axis=1)
+        w1, w2 = np.linalg.lstsq(m, p - a, rcond=None)[0]
+        uv = (1 - w1 - w2) * head.uv[f[0]] + w1 * head.uv[f[1]] + w2 * head.uv[f[2]]
+        tu, tv = uv[0] * tw - 0.5, uv[1] * th - 0.5
+        d = np.hypot(xx - tu, yy - tv)
+        tex[d < 14] = 255
+        tex[d < 3.5] = 0
+    from simulator.optics import SceneMesh
+    from simulator.world import head_scene_mesh
+
+    base = head_scene_mesh(head)
+    marked = SceneMesh(base.name, base.vertices, base.faces, base.uv, tex, base.T_model_from_object,
+                       landmarks=base.landmarks)
+    w = SimWorld(12, scene=marked, landmark_noise_px=0.0)
+    try:
+        errs: list[float] = []
+        for angle in (0.0, 45.0):
+            w.set_table_angle(angle)
+            f = w.capture({"fov_deg": 12.0, "focus_mm": 880.0})
+            gray = f.rgb.astype(int).sum(axis=2)
+            vv, uu = np.mgrid[0:400, 0:400]
+            for name, (u, v) in f.truth.landmarks_px.items():
+                if not f.truth.landmark_visible[name] or not (8 < u < 392 and 8 < v < 392):
+                    continue
+                ring = np.hypot(uu - u, vv - v) < 5
+                dark = ring & (gray < 150)
+                # Only markers seen whole, away from depth discontinuities (silhouettes), so
+                # that the disc's image is not cut or folded.
+                r, c = int(round((v - 0.5) / 2)), int(round((u - 0.5) / 2))
+                win = f.truth.true_depth_mm[r - 3:r + 4, c - 3:c + 4]
+                if dark.sum() < 6 or (gray[ring] > 500).sum() < 10 or not np.isfinite(win).all() \
+                        or np.ptp(win) > 12.0:
+                    continue
+                errs.append(float(np.hypot(uu[dark].mean() - u, vv[dark].mean() - v)))
+        assert len(errs) >= 20
+        assert max(errs) < 0.5
+    finally:
+        w.close()
