@@ -38,7 +38,8 @@ class RegistrationConfig:
     collinear_ratio: float = 0.05
     max_landmark_rms_mm: float = 6.0
     landmark_reject_mm: float = 2.5
-    min_landmark_confidence: float = 0.35
+    min_landmark_confidence: float = 0.1
+    landmark_weight_power: float = 0.0
     icp: bool = True
     icp_iterations: int = 30
     icp_stride: int = 1
@@ -91,7 +92,8 @@ def sample_grid(points: F64, uv: F64) -> tuple[F64, NDArray[np.bool_]]:
 
 
 def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[float, float]],
-                 skipped: list[str] | None = None, min_confidence: float = 0.0) -> dict[str, F64]:
+                 skipped: list[str] | None = None, min_confidence: float = 0.0,
+                 confidence: dict[str, float] | None = None) -> dict[str, F64]:
     """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
 
     A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
@@ -113,6 +115,8 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
                 skipped.append(name)
             continue
         out[name] = p[0]
+        if confidence is not None:
+            confidence[name] = float(c[0, 0])
     return out
 
 
@@ -122,10 +126,11 @@ def rotvec_T(x: F64, centre: F64) -> F64:
     return homogeneous(R, centre - R @ centre + x[3:6])
 
 
-def kabsch(src: F64, dst: F64) -> F64:
-    """Closed-form least-squares rigid transform (4×4) taking src (N, 3) onto dst (N, 3)."""
-    cs, cd = src.mean(0), dst.mean(0)
-    H = (src - cs).T @ (dst - cd)
+def kabsch(src: F64, dst: F64, w: F64 | None = None) -> F64:
+    """Closed-form (weighted) least-squares rigid transform (4×4) taking src (N, 3) onto dst (N, 3)."""
+    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    cs, cd = (w[:, None] * src).sum(0) / w.sum(), (w[:, None] * dst).sum(0) / w.sum()
+    H = (w[:, None] * (src - cs)).T @ (dst - cd)
     U, _, Vt = np.linalg.svd(H)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
@@ -137,12 +142,14 @@ def rotation_angle_deg(R: F64) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def powell_landmarks(src: F64, dst: F64) -> tuple[F64, dict[str, float]]:
-    """Minimise Eq. 1, E = Σ‖M·uᵢ − u′ᵢ‖², over M (Eq. 2–3) with Powell's conjugate directions."""
+def powell_landmarks(src: F64, dst: F64, w: F64 | None = None) -> tuple[F64, dict[str, float]]:
+    """Minimise Eq. 1, E = Σ wᵢ‖M·uᵢ − u′ᵢ‖², over M (Eq. 2–3) with Powell's conjugate directions
+    (wᵢ = 1 is the paper's form)."""
     centre = src.mean(0)
+    wt = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
 
     def energy(x: F64) -> float:
-        return float(np.sum((apply(rotvec_T(x, centre), src) - dst) ** 2))
+        return float(np.sum(wt[:, None] * (apply(rotvec_T(x, centre), src) - dst) ** 2))
 
     res = minimize(energy, np.zeros(6), method="Powell", options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
     # Powell's line searches stop at the tolerance; a second start from its answer polishes it
@@ -186,8 +193,9 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     if ref not in meshes:
         raise RegistrationError(f"reference view {ref} is missing from the session")
     no_range: dict[str, list[str]] = {v: [] for v in meshes}
-    lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence)
-           for v in meshes}
+    lm_conf: dict[str, dict[str, float]] = {v: {} for v in meshes}
+    lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence,
+                           lm_conf[v]) for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
     rep: dict[str, object] = {}
@@ -209,8 +217,11 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         common = [k for k, b in zip(common, bad, strict=True) if not b]
         src, dst = src[~bad], dst[~bad]
         _check_spread(v, common, dst, config.collinear_ratio)
-        M, info = powell_landmarks(src, dst)
-        K = kabsch(src, dst)
+        # weight: how reliably each landmark's 3-D point follows from its click in both views
+        # (incidence and distance to holes); 1 mm of click error moves a point further on a slope
+        w = np.array([lm_conf[v][k] * lm_conf[ref][k] for k in common]) ** config.landmark_weight_power
+        M, info = powell_landmarks(src, dst, w)
+        K = kabsch(src, dst, w)
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
         if not info["converged"] or rms > config.max_landmark_rms_mm:
             raise RegistrationError(f"view {v}: landmark registration did not converge (RMS {rms:.2f} mm over "

@@ -70,6 +70,13 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     out["merged_all"] = ev.summary(np.abs(d[~fm.filled]))
     out["filled_patches"] = ev.summary(np.abs(d[fm.filled & face]))
     out["filled_patches_all"] = ev.summary(np.abs(d[fm.filled]))
+    # the nostril openings are cavities in the truth: a patch closing them is 1-2 mm from the walls
+    lm = truth.landmarks_head
+    nostril = np.zeros(len(vh), dtype=bool)
+    for side in ("left", "right"):
+        c = 0.5 * (lm[f"{side}_alar"] + lm["subnasale"])
+        nostril |= np.linalg.norm(vh - c, axis=1) < 8.0
+    out["filled_patches_outside_nostrils"] = ev.summary(np.abs(d[fm.filled & ~nostril]))
     out["interior_holes"] = int(result.report["figures"]["edit"]["open_boundaries"] - 1)
     # spikes: the stage's removals against the injected ones
     s = read_session(session_root)
@@ -223,7 +230,8 @@ def main() -> None:
         "icp_translation_mm_max": worst_views(["icp_registration"], "translation_mm"),
         "merged_face_rms_mm_max": worst(["merged_face", "rms_mm"]),
         "merged_face_p99_mm_max": worst(["merged_face", "p99_mm"]),
-        "filled_rms_mm_max": worst(["filled_patches", "rms_mm"]),
+        "filled_rms_mm_max": worst(["filled_patches_all", "rms_mm"]),
+        "filled_outside_nostrils_rms_mm_max": worst(["filled_patches_outside_nostrils", "rms_mm"]),
         "interior_holes_max": worst(["interior_holes"]),
         "spikes_removed_min": float(min(s["spikes"]["removed_fraction"] for s in subs)),
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
