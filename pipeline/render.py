@@ -369,11 +369,13 @@ class Renderer:
     def draw(self, mesh: GpuMesh, K: Intrinsics, *, T_cam_from_mesh: F64 | None = None,
              lighting: Lighting | None = None, near_mm: float = 50.0, far_mm: float = 10000.0,
              outputs: Sequence[str] = ("color", "depth", "tri_id"),
-             background: tuple[int, int, int] = (0, 0, 0)) -> RenderResult:
+             background: tuple[int, int, int] = (0, 0, 0), cull_back_faces: bool = False) -> RenderResult:
         """Render an uploaded mesh seen by camera ``K`` (in this renderer's pixel units).
 
         T_cam_from_mesh: 4×4 rigid transform from the mesh frame to the camera frame (default
         identity: vertices are already camera-frame mm). Only the listed ``outputs`` are read back.
+        cull_back_faces: skip triangles facing away from the camera (faces counter-clockwise seen
+        from outside); faster for closed meshes, whose back faces are never the nearest surface.
         """
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
@@ -410,7 +412,12 @@ class Renderer:
                 ctx.viewport = (0, 0, w, h)
                 self._fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
                 ctx.enable(moderngl.DEPTH_TEST)
-                ctx.disable(moderngl.CULL_FACE)
+                if cull_back_faces:
+                    # The y-down projection mirrors the image, so outward CCW faces appear clockwise.
+                    ctx.front_face = "cw"
+                    ctx.enable(moderngl.CULL_FACE)
+                else:
+                    ctx.disable(moderngl.CULL_FACE)
                 mesh._vao.render(moderngl.TRIANGLES)
                 # tri_id is always read: it is the coverage mask for the other outputs.
                 raw = {k: self._targets[k].read() for k in {*outputs, "tri_id"}}
@@ -424,11 +431,12 @@ class Renderer:
                normals: NDArray[np.floating] | None = None,
                lighting: Lighting | None = None, near_mm: float = 50.0, far_mm: float = 10000.0,
                outputs: Sequence[str] = ("color", "depth", "tri_id"),
-               background: tuple[int, int, int] = (0, 0, 0)) -> RenderResult:
+               background: tuple[int, int, int] = (0, 0, 0), cull_back_faces: bool = False) -> RenderResult:
         """One-shot render: upload, draw, free. See :meth:`upload_mesh` and :meth:`draw`."""
         mesh = self.upload_mesh(vertices, faces, colors=colors, uv=uv, texture=texture, normals=normals)
         try:
             return self.draw(mesh, K, T_cam_from_mesh=T_cam_from_mesh, lighting=lighting,
-                             near_mm=near_mm, far_mm=far_mm, outputs=outputs, background=background)
+                             near_mm=near_mm, far_mm=far_mm, outputs=outputs, background=background,
+                             cull_back_faces=cull_back_faces)
         finally:
             self.free_mesh(mesh)

@@ -45,7 +45,10 @@ REASON_NAMES = {PRESENT: "present", BACKGROUND: "background", OCCLUDED_LASER: "l
 
 @dataclass
 class SceneMesh:
-    """A textured mesh in its own frame, placed in the ``model`` frame by ``T_model_from_object``."""
+    """A textured mesh in its own frame, placed in the ``model`` frame by ``T_model_from_object``.
+
+    Faces are counter-clockwise seen from outside (the scanner renders front faces only).
+    """
 
     name: str
     vertices: F64
@@ -160,7 +163,7 @@ class ScannerOptics:
         lighting = Lighting(ambient=0.10, lights=(((0.0, -0.25, -1.0), 0.50), ((-0.6, -0.8, -0.5), 0.22)),
                             specular=0.05, shininess=25.0)
         cam = self.renderer.draw(gpu, K401, T_cam_from_mesh=T_scanner_from_object, lighting=lighting,
-                                 outputs=("color", "albedo", "depth", "normal"))
+                                 outputs=("color", "albedo", "depth", "normal"), cull_back_faces=True)
         t["camera_pass"] = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
         assert cam.depth_mm is not None and cam.color is not None
@@ -179,7 +182,7 @@ class ScannerOptics:
         K_laser = Intrinsics.for_field_of_view(min(s["fov_deg"] + 6.0, 66.0), LASER_SAMPLES)
         T_lo = T_laser_from_scanner @ (sweep_poses[-1] if sweep_poses else T_scanner_from_object)
         las = self.laser_renderer.draw(self.upload(mesh, self.laser_renderer), K_laser, T_cam_from_mesh=T_lo,
-                                       outputs=("depth",))
+                                       outputs=("depth",), cull_back_faces=True)
         assert las.depth_mm is not None
         t["laser_pass"] = (time.perf_counter() - t1) * 1e3
 
@@ -260,7 +263,8 @@ class ScannerOptics:
         bands = np.array_split(np.arange(RANGE_SIZE), len(poses))
         z, normal, albedo_red = z.copy(), normal.copy(), albedo_red.copy()
         for cols, T in zip(bands, poses, strict=True):
-            res = self.renderer.draw(gpu, K401, T_cam_from_mesh=T, outputs=("albedo", "depth", "normal"))
+            res = self.renderer.draw(gpu, K401, T_cam_from_mesh=T, outputs=("albedo", "depth", "normal"),
+                                     cull_back_faces=True)
             odd = slice(1, None, 2)
             z[:, cols] = res.sample("depth", odd, odd)[:, cols]
             normal[:, cols] = res.sample("normal", odd, odd)[:, cols]

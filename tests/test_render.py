@@ -144,3 +144,13 @@ def test_bad_input_is_refused(renderer: Renderer) -> None:
         renderer.render(np.zeros((3, 3)), np.array([[0, 1, 2]]), K, outputs=("colour",))
     with pytest.raises(ValueError, match="pinhole"):
         renderer.render(np.zeros((3, 3)), np.array([[0, 1, 2]]), Intrinsics(100, 100, 99.5, 99.5, k1=0.1))
+
+
+def test_back_face_culling_keeps_outward_faces(renderer: Renderer) -> None:
+    K = Intrinsics.for_field_of_view(30.0)
+    ccw_towards_camera = np.array([[-50, 50, 800], [50, 50, 800], [0, -50, 800]], float)  # CCW seen from −Z
+    f = np.array([[0, 1, 2]])
+    front = renderer.render(ccw_towards_camera, f, K, outputs=("tri_id",), cull_back_faces=True)
+    back = renderer.render(ccw_towards_camera, f[:, ::-1], K, outputs=("tri_id",), cull_back_faces=True)
+    assert front.tri_id is not None and back.tri_id is not None
+    assert front.tri_id[100, 100] == 0 and (back.tri_id == -1).all()
