@@ -7,7 +7,8 @@ renders one scan through :class:`simulator.optics.ScannerOptics` and returns the
 the registered RGB image and the complete ground truth of that frame.
 
 Thread safety: ``set_table_angle`` (called by the GRBL emulator thread) and ``capture`` (called by
-the scanner emulator thread) may run concurrently; state is guarded by one lock.
+the scanner emulator thread) may run concurrently: the scene state has its own short-held lock and
+captures are serialised by a second one.
 """
 
 from __future__ import annotations
@@ -153,6 +154,7 @@ class SimWorld:
         self.focal_scale = 1.0 + 0.003 * e * rng.standard_normal()
         self.optics = ScannerOptics(optics)
         self._lock = threading.RLock()
+        self._capture_lock = threading.Lock()
         self._angle_deg = 0.0
         self._captures = 0
         self._scan_motion_mm = 0.0
@@ -218,12 +220,15 @@ class SimWorld:
             if not lo <= float(v) <= hi:
                 raise ValueError(f"scan setting {k}={v} is outside {lo}…{hi}")
             s[k] = float(v)
-        with self._lock:
-            angle = self._angle_deg
-            index = self._captures
-            self._captures += 1
-            motion, motion_dir = self._scan_motion_mm, self._scan_motion_dir.copy()
-            self._scan_motion_mm = 0.0
+        # Captures run one at a time, but hold the state lock only to read the scene, so the
+        # turntable can keep reporting its position during a scan.
+        with self._capture_lock:
+            with self._lock:
+                angle = self._angle_deg
+                index = self._captures
+                self._captures += 1
+                motion, motion_dir = self._scan_motion_mm, self._scan_motion_dir.copy()
+                self._scan_motion_mm = 0.0
             rng = np.random.default_rng([self.seed, 7003, index])
             K = self.intrinsics_for(s["fov_deg"])
             T_s_m = T_scanner_from_model(angle, self.axis_point_mm, self.axis_direction)
