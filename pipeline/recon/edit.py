@@ -126,11 +126,18 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
 
 
 def boundary_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Edges (K, 2) used by exactly one triangle."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return e[cnt[inv.ravel()] == 1]
+    """Edges (K, 2) used by exactly one triangle, in their faces' direction."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    n = int(e.max()) + 1 if len(e) else 1
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    first = np.ones(len(ks), dtype=bool)
+    first[1:] = ks[1:] != ks[:-1]
+    start = np.flatnonzero(first)
+    counts = np.diff(np.append(start, len(ks)))
+    single = order[start[counts == 1]]
+    return e[np.sort(single)]
 
 
 def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArray[np.int64]]:

@@ -100,7 +100,9 @@ def rasterize_on_grid(renderer: Renderer, vertices: F64, faces: NDArray[np.int64
     warped = np.stack([phi * z, -psi * z, z], axis=1)
     K = grid_camera(phi0, psi0, step)
     col = np.repeat(np.clip(values, 0.0, 1.0)[:, None], 3, axis=1)
-    res = renderer.render(warped, faces, K, colors=col, outputs=("depth", "tri_id", "albedo"),
+    # unlit: the renderer's normals are not used, so none are computed
+    res = renderer.render(warped, faces, K, colors=col, normals=np.zeros_like(warped),
+                          outputs=("depth", "tri_id", "albedo"),
                           near_mm=_Z0 * 0.5, far_mm=_Z0 + 4 * r_max)
     assert res.depth_mm is not None and res.tri_id is not None and res.albedo is not None
     radius = r_max + _Z0 - res.depth_mm.astype(np.float64)

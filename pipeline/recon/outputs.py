@@ -28,10 +28,11 @@ def ply_bytes(vertices: F64, faces: NDArray[np.int64]) -> bytes:
 
 
 def vertex_normals(v: F64, f: NDArray[np.int64]) -> F64:
-    n = np.zeros_like(v)
+    """Area-weighted unit vertex normals (bincount accumulation: much faster than np.add.at)."""
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
+    idx = np.asarray(f, dtype=np.int64).ravel()
+    w = np.repeat(fn, 3, axis=0)
+    n = np.stack([np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 

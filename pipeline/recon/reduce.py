@@ -57,7 +57,7 @@ def reduce_mesh(vertices: F64, faces: NDArray[np.int64], config: ReduceConfig) -
                            max_iterations=config.max_iterations, preserve_border=True, verbose=False)
         vo, fo, _ = simp.getMesh()
         v_out, f_out = _clean(np.asarray(vo, np.float64), np.asarray(fo, np.int64))
-        if abs(len(v_out) - n_target) <= 0.01 * n_target:
+        if abs(len(v_out) - n_target) <= 0.015 * n_target:
             break
         target_faces = int(target_faces * n_target / max(len(v_out), 1))
     return ReduceResult(vertices=v_out, faces=f_out,

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.geometry import Intrinsics, apply, invert
+from pipeline.recon.outputs import vertex_normals
 from pipeline.render import Lighting, Renderer
 
 if TYPE_CHECKING:
@@ -50,7 +51,8 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
         for i, (n, m) in enumerate(result.meshes.items()):
             v = np.nan_to_num(m.points.reshape(-1, 3))
             col = np.tile(VIEW_COLOURS[i % 4], (len(v), 1))
-            r = ren.render(v, m.faces, Kr, colors=col, lighting=light, outputs=("color",), background=(255, 255, 255))
+            r = ren.render(v, m.faces, Kr, colors=col, normals=vertex_normals(v, m.faces), lighting=light,
+                           outputs=("color",), background=(255, 255, 255))
             assert r.color is not None
             files[f"view_{n}"] = f"report_images/view_{n}.png"
             _png(out / files[f"view_{n}"], r.color)
@@ -62,7 +64,8 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
             fs.append(m.faces + off)
             cs.append(np.tile(VIEW_COLOURS[i % 4], (len(v), 1)))
             off += len(v)
-        r = ren.render(np.concatenate(vs), np.concatenate(fs), Kr, T_cam_from_mesh=cam["front"],
+        va, fa = np.concatenate(vs), np.concatenate(fs)
+        r = ren.render(va, fa, Kr, T_cam_from_mesh=cam["front"], normals=vertex_normals(va, fa),
                        colors=np.concatenate(cs), lighting=light, outputs=("color",), background=(255, 255, 255))
         assert r.color is not None
         files["registered"] = "report_images/registered.png"
@@ -70,8 +73,9 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
         # 4–5: merged and edited surface, filled cells in red
         fm = result.full_mesh
         col = np.where(fm.filled[:, None], np.array([[0.9, 0.2, 0.2]]), np.array([[0.85, 0.85, 0.85]]))
-        for n, T in cam.items():
-            r = ren.render(fm.vertices, fm.faces, Kr, T_cam_from_mesh=T, colors=col, lighting=light,
+        fn_full = vertex_normals(fm.vertices, fm.faces)
+        for n, T in list(cam.items())[:2]:
+            r = ren.render(fm.vertices, fm.faces, Kr, T_cam_from_mesh=T, colors=col, normals=fn_full, lighting=light,
                            outputs=("color",), background=(255, 255, 255))
             assert r.color is not None
             files[f"merged_{n}"] = f"report_images/merged_{n}.png"
@@ -85,16 +89,19 @@ def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: In
         fv = fmod.vertices[fmod.faces].reshape(-1, 3)
         ff = np.arange(len(fv)).reshape(-1, 3)
         fc = np.repeat(_heat((la - lo) / max(hi - lo, 1e-9)), 3, axis=0)
-        r = ren.render(fv, ff, Kr, T_cam_from_mesh=cam["front"], colors=fc, lighting=light, outputs=("color",),
+        r = ren.render(fv, ff, Kr, T_cam_from_mesh=cam["front"], colors=fc, normals=np.repeat(
+                           vertex_normals(fmod.vertices, fmod.faces)[fmod.faces].mean(1), 3, axis=0),
+                       lighting=light, outputs=("color",),
                        background=(255, 255, 255))
         assert r.color is not None
         files["reduced"] = "report_images/reduced.png"
         _png(out / files["reduced"], r.color)
         # 7: textured model from every camera, relit by the capture lighting
         uv_gl = np.stack([fmod.uv[:, 0], 1.0 - fmod.uv[:, 1]], axis=1)
+        fn_red = vertex_normals(fmod.vertices, fmod.faces)
         for n, T in cam.items():
             r = ren.render(fmod.vertices, fmod.faces, Kr, T_cam_from_mesh=T, uv=uv_gl, texture=fmod.texture,
-                           lighting=capture_light, outputs=("color",), background=(255, 255, 255))
+                           normals=fn_red, lighting=capture_light, outputs=("color",), background=(255, 255, 255))
             assert r.color is not None
             files[f"textured_{n}"] = f"report_images/textured_{n}.png"
             _png(out / files[f"textured_{n}"], r.color)

@@ -91,16 +91,20 @@ def texture_size(grid: SphereGrid, r_med: float, config: TextureConfig) -> tuple
     return max(8, int(th * f)), max(8, int(tw * f))
 
 
-def bilinear(img: F64, uv: F64) -> F64:
-    """Bilinear samples (N, C) of an (H, W, C) image at pixel coords (N, 2), edges clamped."""
-    h, w = img.shape[:2]
-    u = np.clip(uv[:, 0], 0, w - 1)
-    v = np.clip(uv[:, 1], 0, h - 1)
-    u0 = np.minimum(np.floor(u).astype(int), w - 2)
-    v0 = np.minimum(np.floor(v).astype(int), h - 2)
-    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
-    return ((1 - fv) * ((1 - fu) * img[v0, u0] + fu * img[v0, u0 + 1])
-            + fv * ((1 - fu) * img[v0 + 1, u0] + fu * img[v0 + 1, u0 + 1]))
+def bilinear(img: NDArray[np.uint8], uv: F64) -> F64:
+    """Bilinear samples (N, 3) of an (H, W, 3) image at pixel coords (N, 2), edges clamped (cv2.remap;
+    the points are laid out as rows of 1024 because remap maps are images)."""
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 3))
+    cols = 1024
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n], my[:n] = uv[:, 0], uv[:, 1]
+    out = cv2.remap(img.astype(np.float32), mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out.reshape(-1, 3)[:n], dtype=np.float64)
 
 
 def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, views: list[ViewImage],
@@ -133,7 +137,8 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     try:
         for view in views:
             T_s_from_m = invert(view.T_model_from_scanner)
-            rr = ren.render(vertices, faces, K, T_cam_from_mesh=T_s_from_m, outputs=("depth",))
+            rr = ren.render(vertices, faces, K, T_cam_from_mesh=T_s_from_m, normals=np.zeros_like(vertices),
+                            outputs=("depth",))
             assert rr.depth_mm is not None
             depth = rr.depth_mm.astype(np.float64)
             ps = apply(T_s_from_m, pts)
@@ -153,7 +158,9 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
             # oblique or edge texels get a tiny weight, not zero, so a texel any view sees is textured
             w = np.where(visible & (cosv > 0), np.where(cosv > config.min_cos, 1.0, 1e-3)
                          * np.clip(cosv, 1e-3, 1) ** config.angle_power * np.maximum(ramp, 1e-2), 0.0)
-            c = bilinear(view.rgb.astype(np.float64), uvp)
+            c = np.zeros((len(uvp), 3))
+            seen = w > 0
+            c[seen] = bilinear(view.rgb, uvp[seen])
             if config.delight:
                 n_cam = nrm @ T_s_from_m[:3, :3].T
                 shade = np.full(len(n_cam), config.ambient)
