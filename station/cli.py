@@ -22,6 +22,7 @@ COMMANDS: tuple[str, ...] = (
     "station.cmd_session",
     "station.cmd_capture",
     "station.cmd_calibrate",
+    "station.cmd_landmarks",
     "station.cmd_reprocess",
     "station.cmd_simulate",
 )
