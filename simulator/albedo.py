@@ -45,7 +45,7 @@ def _value_noise(shape: tuple[int, int], cell: int, rng: np.random.Generator) ->
     return a * (1 - fx) * (1 - fy) + b * fx * (1 - fy) + c * (1 - fx) * fy + d * fx * fy
 
 
-def hair_mask(x: F64, y: F64, z: F64, alpha: F64, lay: FaceLayout) -> F64:
+def hair_mask(y: F64, alpha: F64, lay: FaceLayout) -> F64:
     """Soft mask (0…1) of the scalp hair: above a hairline that dips at the temples and the nape."""
     a = np.abs(alpha)
     side = np.clip((a - np.radians(45)) / np.radians(35), 0, 1)
@@ -123,7 +123,7 @@ def albedo_texture(p: Identity, lay: FaceLayout, x: F64, y: F64, z: F64, alpha: 
     nostril = nostril_weights(pts, p, lay).reshape(shape)
     col *= (1.0 - 0.95 * np.clip(nostril * 2.5, 0.0, 1.0))[..., None]
     # Scalp hair.
-    hair = hair_mask(x, y, z, alpha, lay)[..., None]
+    hair = hair_mask(y, alpha, lay)[..., None]
     hair_tex = hair_col * (1.0 + 0.35 * _value_noise(shape, 2, rng))[..., None]
     col = col * (1 - hair) + hair_tex * hair
     return np.clip(np.rint(col * 255.0), 0, 255).astype(np.uint8)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -282,9 +281,3 @@ class SimWorld:
     def close(self) -> None:
         """Free the GL context."""
         self.optics.close()
-
-    def describe(self) -> dict[str, Any]:
-        """JSON-able summary of the set-up (for logs and session metadata)."""
-        return {"seed": self.seed, "subject": self.mesh.name, "target": self.target,
-                "axis_point_mm": self.axis_point_mm.tolist(), "axis_direction": self.axis_direction.tolist(),
-                "focal_scale": self.focal_scale, "motion_mm": self.motion_mm, "motion_deg": self.motion_deg}
