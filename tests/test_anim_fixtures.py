@@ -100,3 +100,19 @@ def small_face(mirror: bool = True, target: int = 4000) -> tuple[F64, NDArray[np
         return sv, sf, lm, mi
     dv, df = decimate(v, f, target)
     return dv, df, lm, np.arange(len(dv))
+
+
+def save_test_model(out_dir: object, target: int = 2000, mirror: bool = False) -> object:
+    """Write a reconstruction-style face model folder (textured, landmarks) cut from the simulator head."""
+    from pathlib import Path
+
+    from pipeline.face_model import FaceModel, save_face_model
+
+    v, f, lm, _ = small_face(mirror, target)
+    # planar texture coordinates over the face bounds, a skin-coloured texture with darker lips/brows
+    lo, hi = v[:, :2].min(0), v[:, :2].max(0)
+    uv = (v[:, :2] - lo) / (hi - lo)
+    tex = np.full((128, 128, 3), (205, 160, 140), np.uint8)
+    tex[::16] = (150, 110, 100)
+    save_face_model(Path(str(out_dir)), FaceModel(v, f, uv, tex, lm))
+    return out_dir

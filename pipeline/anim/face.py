@@ -14,7 +14,15 @@ from numpy.typing import NDArray
 
 from pipeline.anim.face_frame import FaceFrame
 from pipeline.anim.muscles import MuscleField, build_muscles
-from pipeline.anim.skin import Skin, SkinParams, build_skin, vertex_normals, weld_vertices
+from pipeline.anim.skin import (
+    Skin,
+    SkinParams,
+    build_skin,
+    smooth_normals,
+    unique_edges,
+    vertex_normals,
+    weld_vertices,
+)
 from pipeline.anim.skull import Skull, fit_skull
 from pipeline.anim.tissue_depth import depth_points, interpolate_depth
 
@@ -35,7 +43,7 @@ class FaceConfig:
     mobile_support_kpa_per_mm: float = 0.2   # normal support under the lips and lids
     attach_gap_mm: float = 6.0          # hypodermal nodes within this of bone are tethered
     volume_factor: float = 3.0          # κ / E per slab: bulk-like term of a nearly incompressible tissue
-    slit_factor: float = 0.02           # stiffness left on springs across the lip line (mouth can open)
+    slit_factor: float = 1e-4           # stiffness left on springs across the lip line (mouth can open)
 
 
 @dataclass
@@ -47,14 +55,14 @@ class Face:
     frame: FaceFrame
     muscles: MuscleField
     kinematic: BOOL          # (n,) nodes that follow the skull (mesh border)
-    kin_jaw: BOOL            # (n,) kinematic nodes carried by the jaw
+    jaw_weight: F64          # (n,) 0..1: how much of the jaw rotation a node's anchor follows
     attach_node: I64         # (A,) hypodermal nodes tethered to the deep structures
     attach_k: F64            # (A,) tangential tether stiffness, mN/mm
     attach_kn: F64           # (A,) normal tether stiffness, mN/mm
     attach_normal: F64       # (A, 3) outward normal at rest
-    attach_jaw: BOOL         # (A,) tethered to the mandible
     over_bone: BOOL          # (A,) held to the skull (else sliding on deep tissue)
     k0: F64                  # (S,) spring stiffness after the lip slit (mN)
+    tet_scale: F64           # (T,) volume-term factor (slit_factor across the lip line, else 1)
     landmark_names: tuple[str, ...]
     landmark_tri: I64        # (L,) triangle of ``skin.surface_faces``
     landmark_bary: F64       # (L, 3)
@@ -70,38 +78,26 @@ class Face:
         tri = self.skin.surface_faces[self.landmark_tri]
         return np.einsum("lk,lkj->lj", self.landmark_bary, x[tri])
 
+    def _carry(self, p: F64, w: F64, jaw_deg: float) -> F64:
+        moving = w > 0
+        out = p.copy()
+        if jaw_deg != 0.0 and moving.any():
+            for wk in np.unique(w[moving]):
+                sel = w == wk
+                out[sel] = self.skull.jaw_transform(p[sel], jaw_deg * wk)
+        return out
+
     def kinematic_targets(self, jaw_deg: float) -> F64:
         """Positions (n, 3) of the kinematic nodes (others: rest) with the jaw at ``jaw_deg``."""
-        x = self.skin.rest.copy()
-        if self.kin_jaw.any():
-            x[self.kin_jaw] = self.skull.jaw_transform(x[self.kin_jaw], jaw_deg)
-        return x
+        return self._carry(self.skin.rest, self.jaw_weight, jaw_deg)
 
     def attach_targets(self, jaw_deg: float) -> tuple[F64, F64]:
         """Tether anchor points (A, 3) mm and their normals (A, 3) with the jaw at ``jaw_deg``."""
-        t = self.skin.rest[self.attach_node].copy()
-        n = self.attach_normal.copy()
-        j = self.attach_jaw
-        if j.any():
-            tip = self.skull.jaw_transform(t[j] + n[j], jaw_deg)
-            t[j] = self.skull.jaw_transform(t[j], jaw_deg)
-            n[j] = tip - t[j]
-            n[j] /= np.linalg.norm(n[j], axis=1)[:, None]
-        return t, n
-
-
-def _jaw_side(skull: Skull, p: F64) -> BOOL:
-    """True where the nearest bone (in ellipsoid value) is part of the mandible."""
-    q, _ = skull._local(p)
-    fixed = np.full(len(p), np.inf)
-    jaw = np.full(len(p), np.inf)
-    for c, a, is_jaw in zip(skull.centres, skull.axes, skull.jaw_part, strict=True):
-        v = (((q - c) / a) ** 2).sum(1)
-        if is_jaw:
-            jaw = np.minimum(jaw, v)
-        else:
-            fixed = np.minimum(fixed, v)
-    return jaw < fixed
+        p = self.skin.rest[self.attach_node]
+        w = self.jaw_weight[self.attach_node]
+        t = self._carry(p, w, jaw_deg)
+        n = self._carry(p + self.attach_normal, w, jaw_deg) - t
+        return t, n / np.linalg.norm(n, axis=1)[:, None]
 
 
 def _lip_side(local: F64, lm_local: dict[str, F64]) -> tuple[BOOL, BOOL]:
@@ -126,7 +122,7 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wv, weld = weld_vertices(vertices)
     wf = weld[np.asarray(faces, dtype=np.int64)]
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
-    n_w, _ = vertex_normals(wv, wf)
+    n_w = smooth_normals(vertex_normals(wv, wf)[0], unique_edges(wf)[0])
     table = interpolate_depth(wv, pts, deps)
     shrink = skull.fit_under(wv, n_w, table)
     bone = skull.bone_depth(wv, n_w, max_mm=float(table.max()) + cfg.attach_gap_mm)
@@ -154,31 +150,47 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
         in_lids |= ((local[:, 0] - e[0]) / (1.1 * ew)) ** 2 + ((local[:, 1] - e[1]) / (0.6 * ew)) ** 2 < 1.0
     over_bone = np.isfinite(bone) & (bone <= skin.depth + cfg.attach_gap_mm)
     mobile = in_mouth | in_lids
-    held = over_bone & ~mobile
-    tv = np.nonzero(~skin.boundary)[0]
+    # Lips are tethered to their own jaw (upper to the maxilla, lower to the mandible) through the
+    # orbicularis and the labial mucosa, so the mouth opens with the jaw.
+    held = (over_bone & ~mobile) | in_mouth
+    tv = np.nonzero(~skin.boundary & ~skin.fold)[0]
     attach_node = tv + 2 * nv
     area = skin.vertex_area[tv]
     attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
     attach_kn = np.where(mobile[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
     attach_kn = np.maximum(attach_kn, attach_k)
-    attach_jaw = _jaw_side(skull, skin.rest[attach_node]) | (in_mouth[tv] & (local[tv, 1] < mouth_c[1]))
 
     # Border nodes follow the bone (the jaw below the mouth line).
-    kinematic = np.tile(skin.boundary, 3)
-    below_mouth = local[:, 1] < mouth_c[1]
-    kin_jaw = kinematic & np.tile(below_mouth, 3) & _jaw_side(skull, skin.rest)
+    # Tight folds (nostril cavities) are thin slivers that would only jitter: they follow the bone too.
+    kinematic = np.tile(skin.boundary | skin.fold, 3)
+    # Jaw weight: 1 below the lip line, blending to 0 over 15 mm above it (quantised to 1/8 so the
+    # rotation is evaluated once per level), only in front of the condyles.
+    in_w, above_line = _lip_side(local, lm_local)
+    stomion_y = 0.5 * (lm_local["upper_lip_mid"][1] + lm_local["lower_lip_mid"][1])
+    corner_y = 0.5 * (lm_local["right_mouth_corner"][1] + lm_local["left_mouth_corner"][1])
+    line_y = np.where(in_w, stomion_y, corner_y)
+    ramp = np.clip((line_y + 4.0 * frame.scale - local[:, 1]) / (15.0 * frame.scale), 0.0, 1.0)
+    ramp = np.where(in_w & ~above_line, 1.0, np.where(in_w, 0.0, ramp))
+    ramp *= np.clip((local[:, 2] - (lm_local["right_tragus"][2] + 15.0)) / 20.0, 0.0, 1.0)
+    d_corner = np.minimum(np.linalg.norm(local[:, :2] - lm_local["right_mouth_corner"][:2], axis=1),
+                          np.linalg.norm(local[:, :2] - lm_local["left_mouth_corner"][:2], axis=1))
+    ramp *= 1.0 - 0.5 * np.exp(-((d_corner / (10.0 * frame.scale)) ** 2))   # corners follow halfway
+    jaw_weight = np.tile(np.round(ramp * 8.0) / 8.0, 3)
 
     # Lip line: springs joining the upper and the lower lip are nearly cut so the mouth can open.
-    in_w, above = _lip_side(local, lm_local)
+    above = above_line
     vi, vj = skin.springs[:, 0] % nv, skin.springs[:, 1] % nv
     across = in_w[vi] & in_w[vj] & (above[vi] != above[vj])
     k0 = np.where(across, skin.k0 * cfg.slit_factor, skin.k0)
+    tv4 = skin.tets % nv
+    t_across = in_w[tv4].all(1) & (above[tv4].any(1) != above[tv4].all(1))
+    tet_scale = np.where(t_across, cfg.slit_factor, 1.0)
 
     muscles = build_muscles(lm, frame, wv, n_w, nv)
     names = tuple(sorted(lm))
     tri, bary = surface_barycentric(wv, skin.surface_faces, np.array([lm[k] for k in names]))
-    return Face(skin, skull, frame, muscles, kinematic, kin_jaw, attach_node, attach_k, attach_kn,
-                skin.normals[tv], attach_jaw, held[tv], k0,
+    return Face(skin, skull, frame, muscles, kinematic, jaw_weight, attach_node, attach_k, attach_kn,
+                skin.normals[tv], held[tv], k0, tet_scale,
                 names, tri, bary,
                 np.array([0.0, cfg.volume_factor * cfg.skin.e_cutis_kpa,
                           cfg.volume_factor * cfg.skin.e_subcutis_kpa]), shrink)

@@ -40,19 +40,19 @@ def _pair(base: str, kind: str, aus: tuple[int, ...], f: float) -> list[MuscleSp
 
 
 MUSCLES: tuple[MuscleSpec, ...] = (
-    MuscleSpec("orbicularis_oris", "sphincter", (23, 24), 3750.0),
-    MuscleSpec("orbicularis_oculi_right", "sphincter", (6, 7), 2250.0),
-    MuscleSpec("orbicularis_oculi_left", "sphincter", (6, 7), 2250.0),
-    *_pair("frontalis_inner", "sheet", (1,), 1750.0),
-    *_pair("frontalis_outer", "sheet", (2,), 1750.0),
-    *_pair("corrugator_supercilii", "linear", (4,), 1750.0),
-    *_pair("levator_labii_superioris_alaeque_nasi", "linear", (9,), 1750.0),
-    *_pair("levator_labii_superioris", "linear", (10,), 1750.0),
-    *_pair("zygomaticus_major", "linear", (12,), 3000.0),
-    *_pair("zygomaticus_minor", "linear", (11,), 1750.0),
-    *_pair("risorius", "linear", (20,), 2250.0),
-    *_pair("depressor_anguli_oris", "linear", (15,), 2500.0),
-    *_pair("mentalis", "linear", (17,), 2250.0),
+    MuscleSpec("orbicularis_oris", "sphincter", (23, 24), 7500.0),
+    MuscleSpec("orbicularis_oculi_right", "sphincter", (6, 7), 4500.0),
+    MuscleSpec("orbicularis_oculi_left", "sphincter", (6, 7), 4500.0),
+    *_pair("frontalis_inner", "sheet", (1,), 3500.0),
+    *_pair("frontalis_outer", "sheet", (2,), 3500.0),
+    *_pair("corrugator_supercilii", "linear", (4,), 3500.0),
+    *_pair("levator_labii_superioris_alaeque_nasi", "linear", (9,), 3500.0),
+    *_pair("levator_labii_superioris", "linear", (10,), 3500.0),
+    *_pair("zygomaticus_major", "linear", (12,), 6000.0),
+    *_pair("zygomaticus_minor", "linear", (11,), 3500.0),
+    *_pair("risorius", "linear", (20,), 4500.0),
+    *_pair("depressor_anguli_oris", "linear", (15,), 5000.0),
+    *_pair("mentalis", "linear", (17,), 4500.0),
 )
 MUSCLE_NAMES: tuple[str, ...] = tuple(m.name for m in MUSCLES)
 MUSCLE_INDEX: dict[str, int] = {n: i for i, n in enumerate(MUSCLE_NAMES)}
@@ -98,16 +98,16 @@ def muscle_geometry(lm: dict[str, F64], f: FaceFrame) -> dict[str, Geometry]:
         b_out = f.offset(lerp(bi, bo, 0.75), dy=3.0)
         g[f"frontalis_outer_{side}"] = Geometry("sheet", b_out, f.offset(b_out, dy=45.0), 13.0 * f.scale)
         g[f"corrugator_supercilii_{side}"] = Geometry(
-            "linear", f.offset(lm["nasion"], dx=4.0 * sx, dy=-3.0, dz=-5.0), f.offset(lerp(bi, bo, 0.3), dy=5.0),
+            "linear", f.offset(lm["nasion"], dx=4.0 * sx, dy=-3.0, dz=-5.0), f.offset(lerp(bi, bo, 0.3), dy=10.0),
             30.0)
         g[f"levator_labii_superioris_alaeque_nasi_{side}"] = Geometry(
-            "linear", f.offset(lerp(lm["nasion"], L("eye_inner"), 0.6), dy=-4.0, dz=-15.0),
+            "linear", f.offset(lerp(lm["nasion"], L("eye_inner"), 0.6), dy=-4.0, dz=-30.0),
             f.offset(L("alar"), dy=-9.0, dx=2.0 * sx), 22.0)
         g[f"levator_labii_superioris_{side}"] = Geometry(
-            "linear", f.offset(L("pupil"), dy=-16.0, dz=-15.0),
+            "linear", f.offset(L("pupil"), dy=-16.0, dz=-30.0),
             f.offset(lerp(lm["upper_lip_mid"], L("mouth_corner"), 0.5), dy=2.0), 20.0)
         g[f"zygomaticus_minor_{side}"] = Geometry(
-            "linear", f.offset(L("cheekbone"), dx=-6.0 * sx, dy=-2.0, dz=-15.0),
+            "linear", f.offset(L("cheekbone"), dx=-6.0 * sx, dy=-2.0, dz=-30.0),
             f.offset(lerp(L("mouth_corner"), lm["upper_lip_mid"], 0.25), dy=2.0), 18.0)
         g[f"zygomaticus_major_{side}"] = Geometry(
             "linear", f.offset(lerp(L("cheekbone"), L("tragus"), 0.3), dz=-4.0), L("mouth_corner"), 22.0)
@@ -116,7 +116,7 @@ def muscle_geometry(lm: dict[str, F64], f: FaceFrame) -> dict[str, Geometry]:
         g[f"depressor_anguli_oris_{side}"] = Geometry(
             "linear", f.offset(L("mouth_corner"), dx=10.0 * sx, dy=-28.0, dz=-8.0), L("mouth_corner"), 22.0)
         g[f"mentalis_{side}"] = Geometry(
-            "linear", f.offset(lm["lower_lip_mid"], dx=6.0 * sx, dy=-8.0, dz=-25.0),
+            "linear", f.offset(lm["lower_lip_mid"], dx=6.0 * sx, dy=-8.0, dz=-50.0),
             f.offset(lm["chin"], dx=6.0 * sx, dy=-4.0), 30.0)
     return g
 

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from pipeline.anim.errors import AnimationError
@@ -24,6 +25,8 @@ I64 = NDArray[np.int64]
 
 LAYER, CONNECTING, CROSSED = 0, 1, 2
 DENSITY_KG_MM3 = 1.1e-6     # soft tissue, 1100 kg/m³ (Duck 1990)
+MASS_FLOOR_FRACTION = 0.2
+NORMAL_SMOOTHING = 8        # neighbour-averaging passes of the tracing normals
 MIN_DEPTH_MM = 1.0          # thinnest tissue kept where the surface curves tightly
 
 
@@ -33,7 +36,7 @@ class SkinParams:
 
     cutis_mm: float = 2.0            # epidermis + dermis thickness (facial skin 1.5–2.5 mm)
     e_cutis_kpa: float = 60.0        # small-strain modulus of the cutis (in-vivo suction, toe region)
-    e_subcutis_kpa: float = 8.0      # fat + relaxed mimetic muscle
+    e_subcutis_kpa: float = 20.0      # fat + relaxed mimetic muscle
     shear_fraction: float = 0.35     # crossed-spring modulus as a fraction of the slab modulus (G ≈ E/3)
     nonlinearity_a: float = 1.5      # exponent a of Eq. 5 (stiffening with |strain|)
     damping_per_s: tuple[float, float, float] = (20.0, 40.0, 60.0)   # mass-proportional, per node layer
@@ -59,6 +62,7 @@ class Skin:
     rest_sign: F64          # (T,) sign of each tetrahedron's rest volume (+1 except at tight folds)
     vertex_area: F64        # (nv,) mm², one third of the adjacent triangle areas
     boundary: NDArray[np.bool_]  # (nv,) vertex lies on the open mesh border
+    fold: NDArray[np.bool_]      # (nv,) vertex in a tight fold (e.g. nostril) where the tissue was thinned
     a: float
 
 
@@ -92,6 +96,19 @@ def unique_edges(f: I64) -> tuple[I64, NDArray[np.bool_]]:
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     ue, counts = np.unique(e, axis=0, return_counts=True)
     return ue, counts == 1
+
+
+def smooth_normals(n: F64, edges: I64, iterations: int = NORMAL_SMOOTHING) -> F64:
+    """Average unit normals over mesh neighbours: the inward tracing then stays smooth across grooves
+    (lip line, nostrils), so offset layers do not form slivers there."""
+    nv = len(n)
+    W = sp.csr_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                      shape=(nv, nv))
+    out = n.copy()
+    for _ in range(iterations):
+        out = out + W @ out
+        out /= np.linalg.norm(out, axis=1)[:, None]
+    return out
 
 
 def safe_depth(v: F64, n: F64, edges: I64, depth: F64, fraction: float = 0.6) -> F64:
@@ -145,6 +162,7 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     nv = len(v)
     n, varea = vertex_normals(v, f)
     edges, border = unique_edges(f)
+    n = smooth_normals(n, edges)
     boundary = np.zeros(nv, dtype=bool)
     boundary[edges[border].ravel()] = True
     depth = np.asarray(depth_fn(v, n), dtype=np.float64)
@@ -153,11 +171,13 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     # Where the surface folds tightly (e.g. nostril cavities) an inward offset turns prisms inside
     # out: thin the tissue there until the prisms are positive or the depth is 1/16 of the table.
     rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
+    fold = np.zeros(nv, dtype=bool)
     for _ in range(4):
         bad = vol <= 0
         if not bad.any():
             break
         verts = np.unique(tets[bad] % nv)
+        fold[verts] = True
         depth[verts] = np.maximum(0.5 * depth[verts], MIN_DEPTH_MM)
         rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
     rest_sign = np.sign(vol)
@@ -204,10 +224,13 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     node_vol = np.zeros(3 * nv)
     for k in range(4):
         np.add.at(node_vol, tets[:, k], np.abs(vol) / 4.0)
+    # Nodes of slivers at tight folds (nostrils) would carry almost no mass and stiffness and jitter;
+    # a floor of a fifth of the median node mass changes the total by well under 1 %.
     mass = DENSITY_KG_MM3 * node_vol
+    mass = np.maximum(mass, MASS_FLOOR_FRACTION * np.median(mass))
     damping = np.repeat(np.asarray(params.damping_per_s, dtype=np.float64), nv)
     return Skin(nv, f, weld, rest, n, depth, springs, np.concatenate(K), rest_len, np.concatenate(k0),
-                mass, damping, tets, rest_sign, varea, boundary, params.nonlinearity_a)
+                mass, damping, tets, rest_sign, varea, boundary, fold, params.nonlinearity_a)
 
 
 def inverted_elements(skin: Skin, x: F64, sliver_fraction: float = 0.05) -> int:

@@ -1,0 +1,71 @@
+"""Running the face: static expressions to equilibrium and keyframed timelines.
+
+Equilibrium is declared when the fastest node moves slower than ``speed_mm_s`` for ``hold`` steps in a
+row (kinetic energy is reported too); a run that does not get there within ``max_steps`` is reported
+as not at equilibrium, never silently accepted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.anim.dynamics import ImplicitEuler, StepInfo
+from pipeline.anim.face import Face
+from pipeline.anim.skin import inverted_elements
+
+F64 = NDArray[np.float64]
+FRAME_S = 1.0 / 60.0
+
+
+@dataclass
+class RunResult:
+    x: F64                       # (n, 3) final node positions, mm
+    steps: int
+    at_equilibrium: bool
+    info: StepInfo
+    inverted: int
+    max_displacement_mm: float
+    trajectory: list[F64]        # epidermis positions (nv, 3) per recorded frame
+
+
+def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: int = 240,
+                       speed_mm_s: float = 2.0, hold: int = 3, record_every: int = 0,
+                       solver: ImplicitEuler | None = None) -> RunResult:
+    """Hold the controls from rest (or from ``solver``'s state) until equilibrium or ``max_steps``."""
+    sim = solver or ImplicitEuler(face, FRAME_S)
+    sim.set_controls(activations, jaw)
+    calm = 0
+    traj: list[F64] = []
+    info = StepInfo(0.0, 0.0, 0.0, 0)
+    steps = 0
+    for steps in range(1, max_steps + 1):
+        info = sim.step()
+        if record_every and steps % record_every == 0:
+            traj.append(sim.x[: face.skin.nv].copy())
+        calm = calm + 1 if info.max_speed_mm_s < speed_mm_s else 0
+        if calm >= hold:
+            break
+    disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())
+    return RunResult(sim.x.copy(), steps, calm >= hold, info, inverted_elements(face.skin, sim.x), disp, traj)
+
+
+def run_timeline(face: Face, keys: list[tuple[float, F64, float]], *, tail_s: float = 1.0,
+                 fps: float = 60.0) -> tuple[F64, list[F64], list[StepInfo]]:
+    """Simulate a keyframed timeline at one step per frame. Returns frame times (s), epidermis
+    positions per frame (nv, 3) and the per-step info."""
+    from pipeline.anim.facs import controls_at
+
+    sim = ImplicitEuler(face, 1.0 / fps)
+    end = keys[-1][0] + tail_s
+    times = np.arange(0.0, end + 1e-9, 1.0 / fps)
+    frames: list[F64] = []
+    infos: list[StepInfo] = []
+    for t in times:
+        act, jaw = controls_at(keys, float(t))
+        sim.set_controls(act, jaw)
+        infos.append(sim.step())
+        frames.append(sim.x[: face.skin.nv].copy())
+    return times, frames, infos
