@@ -103,6 +103,18 @@ def subject_instruction(view: ViewPlan) -> str:
     return f"{words}. Hold still for a few seconds when I say so."
 
 
+def _preview_title(view_id: str, status: str, reason: str) -> str:
+    """Preview caption: id and status, then the reason cut into short lines."""
+    lines = [f"{view_id} {status}"]
+    words = reason.split()
+    while words and len(lines) < 4:
+        line = ""
+        while words and len(line) + len(words[0]) < 60:
+            line += (" " if line else "") + words.pop(0)
+        lines.append(line or words.pop(0))
+    return "\n".join(lines)
+
+
 def summary_line(view_id: str, status: str, angle: float, rep: QualityReport, preview_rel: str) -> str:
     """One line per attempt: id, status, angle and the key gate values."""
     def val(name: str, fmt: str) -> str:
@@ -276,17 +288,20 @@ class CaptureSession:
         for v in session.views:
             rel = f"{PREVIEW_DIR}/{v.id}.png"
             if rel not in have:
-                png = encode_preview(session.load_range_mm(v), session.load_rgb(v), f"{v.id} {v.status}",
-                                     v.landmarks)
+                png = encode_preview(session.load_range_mm(v), session.load_rgb(v),
+                                     _preview_title(v.id, v.status, v.reason), v.landmarks)
                 self.writer.add_attachment(rel, png, kind="preview")
                 log.info("preview of %s restored on resume", v.id)
 
     def _capture_view(self, view: ViewPlan, index: int, total: int) -> None:
         ui = self.ui
         auto_retakes = 0
+        attempt = 0
         while True:
+            attempt += 1
             ui.say("")
-            ui.say(f"View {index}/{total}: {view.name} — turntable to {view.angle_deg:+.0f}°")
+            again = f" (attempt {attempt})" if attempt > 1 else ""
+            ui.say(f"View {index}/{total}: {view.name}{again} — turntable to {view.angle_deg:+.0f}°")
             ui.tell_subject(subject_instruction(view))
             if not ui.wait_ready(f"Ready for {view.name}?"):
                 self.result.stopped_by_operator = True
@@ -357,8 +372,8 @@ class CaptureSession:
                                            json.dumps(truth, indent=1).encode("utf-8"), kind="simulator-truth")
         preview_rel = f"{PREVIEW_DIR}/{view_id}.png"
         lms = self.writer.session().view(view_id).landmarks
-        self.writer.add_attachment(preview_rel, encode_preview(rng.mm(), rgb, f"{view_id} {status}", lms),
-                                   kind="preview")
+        png = encode_preview(rng.mm(), rgb, _preview_title(view_id, status, reason), lms)
+        self.writer.add_attachment(preview_rel, png, kind="preview")
         self.ui.say(summary_line(view_id, status, measured, rep, preview_rel))
         return view_id
 

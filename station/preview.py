@@ -11,17 +11,21 @@ from numpy.typing import NDArray
 
 from pipeline.session_format import write_atomic
 
+RELIEF_MM = 70.0
+
 
 def colorize_range(range_mm: NDArray[np.floating], size: int = 400) -> NDArray[np.uint8]:
     """Range (mm, NaN missing) as an RGB image (size × size): near = warm, far = cool, missing = black.
 
-    The colour scale spans the 2nd–98th percentile of the valid depths, so the face's relief
-    fills the map whatever the standoff.
+    The colour scale starts at the nearest surface (1st percentile) and spans ``RELIEF_MM``,
+    about a face's depth, so the face's relief fills the map whatever the standoff; anything
+    deeper is the coolest colour.
     """
     valid = np.isfinite(range_mm)
     out = np.zeros((*range_mm.shape, 3), dtype=np.uint8)
     if valid.any():
-        lo, hi = np.percentile(range_mm[valid], [2.0, 98.0])
+        lo = float(np.percentile(range_mm[valid], 1.0))
+        hi = lo + RELIEF_MM
         t = np.clip((range_mm - lo) / max(float(hi - lo), 1e-6), 0.0, 1.0)
         idx = np.where(valid, np.round(255.0 * (1.0 - t)), 0).astype(np.uint8)
         bgr = cv2.applyColorMap(idx, cv2.COLORMAP_TURBO)
@@ -33,7 +37,8 @@ def preview_image(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title:
                   landmarks: Mapping[str, tuple[float, float]] | None = None) -> NDArray[np.uint8]:
     """Side-by-side preview (H × 2W × 3, RGB order): colour-mapped range left, RGB right.
 
-    Landmarks (RGB pixel coordinates) are drawn on both halves; ``title`` goes in the top-left corner.
+    Landmarks (RGB pixel coordinates) are drawn on both halves; ``title`` (one or more lines)
+    goes in the top-left corner.
     """
     h, w = rgb.shape[:2]
     left = colorize_range(range_mm, size=w)
@@ -42,9 +47,10 @@ def preview_image(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], title:
     for u, v in (landmarks or {}).values():
         for off in (0, w):
             cv2.drawMarker(img, (int(round(u)) + off, int(round(v))), (255, 255, 255), cv2.MARKER_CROSS, 7, 1)
-    if title:
-        cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    for i, line in enumerate(title.splitlines()):
+        y = 20 + 18 * i
+        cv2.putText(img, line, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, line, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
