@@ -1,7 +1,7 @@
 """Content-addressed cache of stage outputs: OUT/.cache/<stage>-<key>.npz.
 
-A stage's key hashes its name, a format version, its parameters and the keys (content hashes) of
-its inputs, so changing one parameter recomputes only the stages downstream of it. Outputs are
+A stage's key hashes its name, a format version, the code's hash, its parameters and the keys
+(content hashes) of its inputs, so changing one parameter recomputes only the stages downstream of it. Outputs are
 dataclasses of numpy arrays, numbers, strings, lists and dicts, stored without pickle: arrays go to
 npz members, the structure to a JSON member.
 """
@@ -23,6 +23,22 @@ import numpy as np
 
 T = TypeVar("T")
 CACHE_VERSION = 1
+
+
+def _code_hash() -> str:
+    """Hash of the reconstruction code and the shared modules it uses: a changed algorithm must not
+    reuse outputs cached by the old one."""
+    here = Path(__file__).resolve().parent
+    files = sorted(here.glob("*.py")) + [here.parent / "geometry.py", here.parent / "render.py"]
+    h = hashlib.sha256()
+    for f in files:
+        if f.is_file():
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+CODE_HASH = _code_hash()
 
 
 def hash_array(a: np.ndarray) -> str:
@@ -48,7 +64,7 @@ def _jsonable(obj: Any) -> Any:
 
 def stage_key(stage: str, params: Any, inputs: dict[str, str]) -> str:
     """Content hash of a stage run: name, cache version, parameters, input hashes."""
-    doc = {"stage": stage, "version": CACHE_VERSION, "params": _jsonable(params),
+    doc = {"stage": stage, "version": CACHE_VERSION, "code": CODE_HASH, "params": _jsonable(params),
            "inputs": dict(sorted(inputs.items()))}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:24]
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from pipeline.geometry import Intrinsics, apply
 from pipeline.recon.rangemesh import RangeMesh
@@ -30,13 +31,17 @@ _Z0 = 1000.0
 class MergeConfig:
     """spacing_mm: grid step on the surface (at the median radius); centre_back_mm: how far behind the
     points' centroid (along model −Z) the centre of the directions lies; outlier_mm: a view further
-    than this from the best-confidence view in a cell is left out there; margin_cells: empty border."""
+    than this from the best-confidence view in a cell is left out there; margin_cells: empty border;
+    blend: how overlapping views combine — the alternatives exist to measure the choice
+    (docs/reconstruction.md)."""
 
     spacing_mm: float = 1.0
     centre_back_mm: float = 90.0
     outlier_mm: float = 1.0
     min_weight: float = 1e-3
     margin_cells: int = 4
+    smooth_mm: float = 0.0
+    blend: str = "weighted"  # "weighted" (default) | "uniform" (no feathering) | "best" (one view per cell)
 
 
 @dataclass
@@ -127,6 +132,16 @@ def grid_frame(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Merg
     return centre, phi0, psi0, step, h, w, float(r.max()) + 50.0
 
 
+def smooth_radius(radius: F64, weight: F64, sigma_cells: float) -> F64:
+    """Weight-normalised Gaussian smoothing of the fused radius over measured cells only."""
+    ok = np.isfinite(radius) & (weight > 0)
+    w = np.where(ok, weight, 0.0)
+    num = ndimage.gaussian_filter(np.where(ok, radius, 0.0) * w, sigma_cells, truncate=2.5)
+    den = ndimage.gaussian_filter(w, sigma_cells, truncate=2.5)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok & (den > 0), num / den, np.nan)
+
+
 @dataclass
 class MergeResult:
     grid: SphereGrid
@@ -155,9 +170,17 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
     best = np.take_along_axis(R, np.argmax(W, axis=0)[None], 0)[0]
     agree = np.abs(R - best) <= config.outlier_mm
     W = np.where(agree & np.isfinite(R), W, 0.0)
+    if config.blend == "uniform":
+        W = (W > 0).astype(np.float64)
+    elif config.blend == "best":
+        W = np.where(np.arange(len(W))[:, None, None] == np.argmax(W, axis=0)[None], W, 0.0)
+    elif config.blend != "weighted":
+        raise ValueError(f"merge blend must be weighted, uniform or best, got {config.blend!r}")
     wsum = W.sum(0)
     with np.errstate(invalid="ignore", divide="ignore"):
         fused = np.where(wsum > 0, np.nansum(np.where(W > 0, R, 0.0) * W, axis=0) / wsum, np.nan)
+    if config.smooth_mm > 0:
+        fused = smooth_radius(fused, wsum, config.smooth_mm / config.spacing_mm)
     n_views = (W > 0).sum(0)
     grid = SphereGrid(centre=centre, phi0=phi0, psi0=psi0, step=step, radius=fused, weight=wsum,
                       filled=np.zeros(fused.shape, dtype=bool))
