@@ -51,6 +51,7 @@ class RegistrationConfig:
     icp_tol_deg: float = 1e-4
     icp_tol_mm: float = 1e-4
     icp_max_step_mm: float = 10.0
+    icp_pairs: str = "all"  # "all" overlaps at once, or "reference": each view against the reference only
 
 
 @dataclass
@@ -282,7 +283,8 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
     free = [v for v in names if v != config.reference]
     col = {v: 6 * i for i, v in enumerate(free)}
     T = {v: T0[v].copy() for v in names}
-    pairs = [(a, b) for a in names for b in names if a != b]
+    pairs = [(a, b) for a in names for b in names if a != b
+             and (config.icp_pairs == "all" or config.reference in (a, b))]
     reject = config.icp_reject_mm
     history: list[dict[str, float]] = []
     counts: dict[str, int] = {}

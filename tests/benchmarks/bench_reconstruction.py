@@ -194,10 +194,76 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     return fig
 
 
+def ablation(seed: int, work: Path) -> dict[str, Any]:
+    """Measured figures behind the method choices in docs/reconstruction.md (one subject)."""
+    import dataclasses
+
+    from pipeline.recon.merge import grid_mesh
+    from pipeline.recon.metrics import MeshDistance
+    from pipeline.recon.reduce import ReduceConfig, reduce_mesh, reduction_error
+    from pipeline.recon.run import config_from_dict
+    from simulator.head import Identity, build_head, face_layout
+
+    root = work / f"a{seed}"
+    truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
+    session = read_session(root)
+    ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in truth.identity.items()})
+    flat = build_head(ident.replace(wrinkle_depth_mm=0.0))
+    wy = face_layout(ident).wrinkle_y
+    out: dict[str, Any] = {"merge": {}, "registration": {}, "reduction": {}}
+    variants: dict[str, dict[str, Any]] = {
+        "weighted (default)": {}, "uniform weights": {"merge": {"blend": "uniform"}},
+        "best view per cell": {"merge": {"blend": "best"}}, "smoothed 0.5 mm": {"merge": {"smooth_mm": 0.5}},
+        "grid 0.8 mm": {"merge": {"spacing_mm": 0.8}}, "grid 1.3 mm": {"merge": {"spacing_mm": 1.3}},
+    }
+    for name, doc in variants.items():
+        cfg = config_from_dict({**doc, "report_images": False, "reduction_figures": False})
+        t0 = time.perf_counter()
+        r = reconstruct(session, work / f"abl{seed}", cfg)
+        fm = r.full_mesh
+        vh = head_frame(r, truth, fm.vertices)
+        face = face_region(truth, vh) & ~fm.filled
+        d = ev.signed_offsets(vh, truth.vertices_head, truth.faces)
+        band = (np.abs(vh[:, 1] - wy) < 0.8) & (np.abs(vh[:, 0]) < 30) & ~fm.filled
+        out["merge"][name] = {"rms_mm": float(np.sqrt(np.mean(d[face] ** 2))),
+                              "p99_mm": float(np.percentile(np.abs(d[face]), 99)),
+                              "wrinkle_depth_mm": float(-ev.signed_offsets(vh[band], flat.vertices, flat.faces).mean()),
+                              "vertices": len(fm.vertices), "seconds": time.perf_counter() - t0}
+    Tt = true_poses(truth)
+    c = np.array([0.0, 0.0, 900.0])
+    for name, doc in {"joint, all pairs (default)": {}, "each side view to front only": {"sequential": True}}.items():
+        base = ReconConfig()
+        rcfg = dataclasses.replace(base.registration, **({"icp_pairs": "reference"} if doc else {}))
+        r = reconstruct(session, work / f"abl{seed}", dataclasses.replace(base, registration=rcfg,
+                                                                          report_images=False, reduction_figures=False))
+        out["registration"][name] = ev.pose_errors(r.registration.T_final, Tt, "front", c)
+    # reduction: quadric decimation vs taking every second grid cell (75 % fewer vertices)
+    r = reconstruct(session, work / f"abl{seed}", ReconConfig(report_images=False, reduction_figures=False))
+    fm = r.full_mesh
+    g = r.grid_edit.grid
+    g2 = dataclasses.replace(g, radius=g.radius[::2, ::2], weight=g.weight[::2, ::2], filled=g.filled[::2, ::2],
+                             step=2 * g.step)
+    v2, f2, _ = grid_mesh(g2)
+    d2 = MeshDistance(v2, f2).distance(fm.vertices)
+    q = reduce_mesh(fm.vertices, fm.faces, ReduceConfig(reduction=1.0 - len(v2) / len(fm.vertices)))
+    eq = reduction_error(fm.vertices, fm.faces, q.vertices, q.faces)
+    out["reduction"] = {"grid_subsample": {"vertices": len(v2), "rms_mm": float(np.sqrt(np.mean(d2**2))),
+                                           "max_mm": float(d2.max())},
+                        "pyfqmr_same_count": {"vertices": len(q.vertices), "rms_mm": eq["rms_mm"],
+                                              "max_mm": eq["full_to_reduced"]["max_mm"]}}  # type: ignore[index]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--ablation", action="store_true", help="print the figures behind the method choices")
     args = ap.parse_args()
+    if args.ablation:
+        with tempfile.TemporaryDirectory() as tmp:
+            json.dump(ablation(args.seeds[0], Path(tmp)), sys.stdout, indent=1)
+        print()
+        return
     cfg = ReconConfig()
     out: dict[str, Any] = {"subjects": {}}
     with tempfile.TemporaryDirectory() as tmp:
