@@ -71,17 +71,42 @@ class CalibrationRun:
 def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsics, *,
             angles: Sequence[float], sphere_radius_mm: float, board: tuple[int, int], square_mm: float,
             place_target: Callable[[str], None], limits: CalibrationLimits, source: str) -> CalibrationRun:
-    """Scan the sphere at ``angles`` (deg) and the checkerboard at 0°, fit, and check against ``limits``."""
+    """Scan the sphere at ``angles`` (deg) and the checkerboard at 0°, fit, and check against ``limits``.
+
+    The checkerboard's square size, measured with the nominal intrinsics ``K``, gives the
+    focal-length error (lateral scale ∝ 1/f); the focal length is refined by it before the
+    sphere centres and the axis are fitted. The square error before refinement is reported
+    as the projection check, and the sphere's freely fitted radius checks the refined scale.
+    """
     place_target("sphere")
-    centres, spheres, free = [], [], []
-    measured_angles = []
+    ranges, measured_angles = [], []
     for a in angles:
         with ui.step(f"Turning the table to {a:+.0f}°"):
             measured_angles.append(float(turntable.move_to(a)))
         with ui.step(f"Scanning the sphere at {a:+.0f}°"):
-            scan = scanner.scan()
+            ranges.append(scanner.scan().range.mm())
+
+    place_target("checkerboard")
+    with ui.step("Turning the table to 0°"):
+        turntable.move_to(0.0)
+    with ui.step("Scanning the checkerboard"):
+        board_scan = scanner.scan()
+    target: TargetCheck | None
+    try:
+        target = check_planar_target(board_scan.range.mm(), board_scan.rgb.pixels, K, board, square_mm)
+    except FitError as exc:
+        ui.say(f"  projection check failed: {exc}")
+        target = None
+    if target is not None:
+        s = target.square_size_mm / square_mm
+        K = Intrinsics(K.fx * s, K.fy * s, K.cx, K.cy, K.k1, K.k2)
+        ui.say(f"  checkerboard squares measure {target.square_size_mm:.3f} mm of {square_mm:g}: focal length "
+               f"refined by {100 * (s - 1):+.3f} % to {K.fx:.2f} px")
+
+    centres, spheres, free = [], [], []
+    for a, rng in zip(angles, ranges, strict=True):
         try:
-            pts = sphere_points(scan.range.mm(), K)
+            pts = sphere_points(rng, K)
             fit = fit_sphere(pts, radius_mm=sphere_radius_mm)
             free.append(fit_sphere(pts).radius_mm)
         except FitError as exc:
@@ -94,17 +119,6 @@ def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsic
         axis = fit_turntable_axis(np.array(centres), np.array(measured_angles))
     except FitError as exc:
         raise StationError(f"turntable axis: {exc}") from exc
-
-    place_target("checkerboard")
-    with ui.step("Turning the table to 0°"):
-        turntable.move_to(0.0)
-    with ui.step("Scanning the checkerboard"):
-        scan = scanner.scan()
-    try:
-        target: TargetCheck | None = check_planar_target(scan.range.mm(), scan.rgb.pixels, K, board, square_mm)
-    except FitError as exc:
-        ui.say(f"  projection check failed: {exc}")
-        target = None
 
     failures = []
     worst_sphere = max(s.rms_mm for s in spheres)
@@ -137,6 +151,7 @@ def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsic
         "sphere_circle_radius_mm": axis.circle_radius_mm,
     }
     if target is not None:
+        residuals["focal_refinement_pct"] = 100.0 * (target.square_size_mm / square_mm - 1.0)
         residuals.update({
             "target_reprojection_rms_px": target.reprojection_rms_px,
             "target_plane_rms_mm": target.plane_rms_mm,

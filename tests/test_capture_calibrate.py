@@ -49,12 +49,15 @@ def test_calibration_recovers_a_perturbed_set_up() -> None:
             table.close()
         err = rig.axis_errors(run.calibration)
         nominal = np.linalg.norm(rig.world.axis_point_mm - rig.world.nominal_axis_point_mm)
+        nominal_focal_pct = 100.0 * (Intrinsics.for_field_of_view(24.0).fx / rig.world.intrinsics.fx - 1.0)
     assert nominal > 1.0  # the perturbation is real
     assert err["axis_point_error_mm"] < 0.3 and err["axis_direction_error_deg"] < 0.1
     assert run.axis.radial_rms_mm < 0.1 and run.axis.angle_rms_deg < 0.05
     assert run.target is not None and run.target.corners_found == 63
-    # The nominal intrinsics are off by the simulated focal error: the board's square size shows it.
-    assert abs(run.target.square_size_error_mm / 25.0 * 100 + err["focal_length_error_pct"]) < 0.3
+    # The nominal focal length is off by the simulated error: the board's square size shows it,
+    # and the refined focal length removes most of it.
+    assert abs(run.target.square_size_error_mm / 25.0 * 100 + nominal_focal_pct) < 0.2
+    assert abs(err["focal_length_error_pct"]) < 0.15
 
 
 @pytest.mark.slow
