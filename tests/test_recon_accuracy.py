@@ -47,13 +47,13 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SessionTruth, R
 def test_icp_registration(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     for view, e in run[3]["icp_registration"].items():
         assert e["rotation_deg"] < 0.05, view
-        assert e["translation_mm"] < 0.05 * 1.3, view  # target 0.05 mm; see docs/reconstruction.md
+        assert e["translation_mm"] < 0.05, view
 
 
 def test_merged_surface_against_truth(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     m = run[3]["merged_face"]
     assert m["n"] > 10000
-    assert m["rms_mm"] <= 0.1 * 1.05
+    assert m["rms_mm"] <= 0.1
     assert abs(m["bias_mm"]) < 0.02
 
 

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from pipeline.geometry import Intrinsics, apply
-from pipeline.recon.rangemesh import RangeMesh
+from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 from pipeline.render import Renderer
 
 F64 = NDArray[np.float64]
@@ -41,6 +41,7 @@ class MergeConfig:
     min_weight: float = 1e-3
     margin_cells: int = 4
     smooth_mm: float = 0.0
+    noise_weighting: bool = False  # measured: slightly worse (the local RMS also holds curvature misfit)
     blend: str = "weighted"  # "weighted" (default) | "uniform" (no feathering) | "best" (one view per cell)
 
 
@@ -158,7 +159,10 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
         radii, weights = {}, {}
         for v, m in meshes.items():
             verts = apply(poses[v], np.nan_to_num(m.points.reshape(-1, 3)))
-            rad, wt, tri = rasterize_on_grid(renderer, verts, m.faces, m.confidence.ravel(), centre, phi0, psi0,
+            # confidence × inverse noise variance, scaled into [0, 1] for the 8-bit colour channel
+            wv = m.confidence * (inverse_variance(m.noise_mm) if config.noise_weighting else 1.0)
+            wv = wv / max(float(np.max(wv)), 1e-12) if config.noise_weighting else wv
+            rad, wt, tri = rasterize_on_grid(renderer, verts, m.faces, wv.ravel(), centre, phi0, psi0,
                                              step, r_max)
             ok = (tri >= 0) & (wt > config.min_weight)
             radii[v] = np.where(ok, rad, np.nan)
