@@ -42,6 +42,9 @@ from station.errors import StationError
 from station.progress import OperatorUI
 
 DEFAULT_ANGLES = (-60.0, -30.0, 0.0, 30.0, 60.0)
+# Corner positions measure the square size to about ±0.1 % (simulated boards, exact set-up):
+# smaller scale errors are left alone rather than replaced by that measurement noise.
+FOCAL_REFINE_MIN_PCT = 0.15
 CALIBRATION_KIND = "facescan-calibration"
 
 
@@ -74,9 +77,10 @@ def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsic
     """Scan the sphere at ``angles`` (deg) and the checkerboard at 0°, fit, and check against ``limits``.
 
     The checkerboard's square size, measured with the nominal intrinsics ``K``, gives the
-    focal-length error (lateral scale ∝ 1/f); the focal length is refined by it before the
-    sphere centres and the axis are fitted. The square error before refinement is reported
-    as the projection check, and the sphere's freely fitted radius checks the refined scale.
+    focal-length error (lateral scale ∝ 1/f); when it exceeds FOCAL_REFINE_MIN_PCT the focal
+    length is refined by it before the sphere centres and the axis are fitted. The square
+    error before refinement is reported as the projection check, and the sphere's freely
+    fitted radius checks the refined scale.
     """
     place_target("sphere")
     ranges, measured_angles = [], []
@@ -97,11 +101,14 @@ def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsic
     except FitError as exc:
         ui.say(f"  projection check failed: {exc}")
         target = None
+    refined_pct = 0.0
     if target is not None:
         s = target.square_size_mm / square_mm
-        K = Intrinsics(K.fx * s, K.fy * s, K.cx, K.cy, K.k1, K.k2)
-        ui.say(f"  checkerboard squares measure {target.square_size_mm:.3f} mm of {square_mm:g}: focal length "
-               f"refined by {100 * (s - 1):+.3f} % to {K.fx:.2f} px")
+        if abs(s - 1.0) * 100.0 > FOCAL_REFINE_MIN_PCT:
+            K = Intrinsics(K.fx * s, K.fy * s, K.cx, K.cy, K.k1, K.k2)
+            refined_pct = 100.0 * (s - 1.0)
+            ui.say(f"  checkerboard squares measure {target.square_size_mm:.3f} mm of {square_mm:g}: focal length "
+                   f"refined by {refined_pct:+.3f} % to {K.fx:.2f} px")
 
     centres, spheres, free = [], [], []
     for a, rng in zip(angles, ranges, strict=True):
@@ -151,7 +158,7 @@ def measure(scanner: Scanner, turntable: Turntable, ui: OperatorUI, K: Intrinsic
         "sphere_circle_radius_mm": axis.circle_radius_mm,
     }
     if target is not None:
-        residuals["focal_refinement_pct"] = 100.0 * (target.square_size_mm / square_mm - 1.0)
+        residuals["focal_refinement_pct"] = refined_pct
         residuals.update({
             "target_reprojection_rms_px": target.reprojection_rms_px,
             "target_plane_rms_mm": target.plane_rms_mm,
