@@ -7,7 +7,8 @@ Construction (docs/simulator.md):
 1. A closed base surface, star-shaped about a centre ``C``: a smooth union of a cranium ellipsoid,
    a jaw ellipsoid and a capped neck cylinder, sampled on an (azimuth, elevation) grid that is
    denser over the face. The union's crease under the jaw is the chin-neck fold.
-2. Facial features displace front-facing vertices along +Z only, so a vertex keeps its (x, y):
+2. Facial features displace front-facing vertices along +Z only, so a vertex keeps its (x, y);
+   the ears likewise displace side vertices along ±X only:
    brow ridge, eye sockets, eyeballs under lids with an almond fissure, cheekbones, a nose (bridge,
    tip, alae, with a crease beside it), lips with a mouth slit and corner pits, nasolabial and
    labiomental folds, chin. Every feature is a smooth function of (x, y) built from the identity.
@@ -36,7 +37,7 @@ F64 = NDArray[np.float64]
 ANCESTRIES = ("european", "african", "east_asian", "south_asian")
 # Star centre of the base surface (head frame, mm); inside every base solid.
 CENTRE = np.array([0.0, -15.0, 15.0])
-N_AZIMUTH = 140       # columns around the head (even: the front midline is a vertex column)
+N_AZIMUTH = 150       # columns around the head (even: the front midline is a vertex column)
 N_ELEVATION = 80      # rings from chin-neck to crown (poles added separately)
 ELEVATION_LIMIT_DEG = 86.0
 TEXTURE_SIZE = (768, 1024)   # (rows, columns) of the albedo texture
@@ -118,6 +119,8 @@ class FaceLayout:
     cheekbone_xy: tuple[float, float]
     hairline_y: float
     wrinkle_y: float
+    ear_centre_zy: tuple[float, float]                               # ear outline centre (z, y)
+    ear_axes_zy: tuple[float, float]
     asym: float
 
 
@@ -243,6 +246,7 @@ def face_layout(p: Identity) -> FaceLayout:
         cheekbone_xy=(p.face_width / 2.0 - 14.0, eye_y - 16.0),
         hairline_y=eye_y + p.brow_height + 48.0,
         wrinkle_y=eye_y + p.brow_height + 22.0,
+        ear_centre_zy=(-14.0, -4.0), ear_axes_zy=(16.0, 0.26 * p.face_height),
         asym=asym,
     )
 
@@ -260,7 +264,8 @@ def _warp(n: int, lo: float, hi: float, density: F64, grid: F64) -> F64:
 def _azimuths() -> F64:
     """Column azimuths (rad), −π…π inclusive (last = seam duplicate), odd about the front midline."""
     g = np.linspace(-np.pi, np.pi, 4001)
-    dens = 0.22 + np.exp(-0.5 * (g / np.radians(38)) ** 2) + 0.7 * np.exp(-0.5 * (g / np.radians(14)) ** 2)
+    dens = (0.22 + np.exp(-0.5 * (g / np.radians(38)) ** 2) + 0.7 * np.exp(-0.5 * (g / np.radians(14)) ** 2)
+            + 0.45 * np.exp(-0.5 * ((np.abs(g) - np.radians(97)) / np.radians(9)) ** 2))     # ears
     a = _warp(N_AZIMUTH + 1, -np.pi, np.pi, dens, g)
     return 0.5 * (a - a[::-1])        # exact odd symmetry
 
@@ -453,6 +458,26 @@ def _nose(x: F64, y: F64, z: F64, p: Identity, lay: FaceLayout) -> F64:
     return _smax(body, wings, 1.5) - groove
 
 
+def ear_displacement(z: F64, y: F64, lay: FaceLayout) -> F64:
+    """Outward (|x|) displacement of the side of the head that forms an ear, at side coords (z, y).
+
+    A flat-topped shell that flares out towards its back rim (helix), with a bowl (concha) in
+    front of it and a small tragus at the front, just ahead of the ear canal.
+    """
+    zc, yc = lay.ear_centre_zy
+    az, ay = lay.ear_axes_zy
+    # Tilt the ear back by 15°.
+    c, s_ = np.cos(np.radians(15)), np.sin(np.radians(15))
+    dz, dy = z - zc, y - yc
+    u, v = (c * dz + s_ * dy) / az, (-s_ * dz + c * dy) / ay
+    q = np.sqrt(u * u + v * v)
+    flare = 5.0 + 11.0 * np.clip(0.5 - 0.5 * u, 0.0, 1.0)           # stands out more at the back
+    shell = flare * np.clip(1.0 - q ** 6, 0.0, 1.0) ** 0.5
+    concha = 7.0 * np.exp(-0.5 * (((u - 0.25) / 0.33) ** 2 + ((v + 0.05) / 0.3) ** 2))
+    tragus = 3.0 * np.exp(-0.5 * (((z - (zc + 0.9 * az)) / 2.5) ** 2 + ((y - 0.0) / 4.0) ** 2))
+    return np.maximum(shell - concha, 0.0) + tragus
+
+
 def nostril_weights(v: F64, p: Identity, lay: FaceLayout) -> F64:
     """Smooth weight (0…1) of the two nostril openings on the nose underside."""
     nx = 0.42 * lay.alar_x
@@ -499,6 +524,8 @@ def _mesh_geometry(p: Identity, lay: FaceLayout) -> tuple[F64, NDArray[np.int32]
     front = _sigmoid((np.cos(A) - 0.35) / 0.08) * _sigmoid((zb - 20.0) / 6.0)
     zf, _ = front_displacement(pts[..., 0], pts[..., 1], zb, p, lay)
     pts[..., 2] = zb + front * (zf - zb)
+    side = _sigmoid((np.abs(pts[..., 0]) - 0.85 * p.head_width / 2.0) / 2.5)
+    pts[..., 0] += np.sign(pts[..., 0]) * side * ear_displacement(pts[..., 2], pts[..., 1], lay)
     lim = np.radians(ELEVATION_LIMIT_DEG)
     poles = np.stack([base_points(np.array(0.0), np.array(-np.pi / 2), p),
                       base_points(np.array(0.0), np.array(np.pi / 2), p)])
@@ -561,7 +588,8 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
         front(f"{nm}_alar", sx * (lay.alar_x + 0.5), lay.subnasale_y + 5.0)
         front(f"{nm}_mouth_corner", sx * lay.mouth_half, lay.mouth_y)
         front(f"{nm}_cheekbone", sx * lay.cheekbone_xy[0], lay.cheekbone_xy[1])
-        pts[f"{nm}_tragus"] = (np.array([sx * 400.0, 0.0, 4.0]), np.array([-sx, 0.0, 0.0]))
+        ear_front_z = lay.ear_centre_zy[0] + 0.9 * lay.ear_axes_zy[0]
+        pts[f"{nm}_tragus"] = (np.array([sx * 400.0, 0.0, ear_front_z]), np.array([-sx, 0.0, 0.0]))
     front("glabella", 0.0, lay.brow_y - 2.0)
     front("nasion", 0.0, lay.nasion_y)
     front("nose_tip", 0.0, lay.nose_tip_y)
