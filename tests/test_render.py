@@ -154,3 +154,19 @@ def test_back_face_culling_keeps_outward_faces(renderer: Renderer) -> None:
     back = renderer.render(ccw_towards_camera, f[:, ::-1], K, outputs=("tri_id",), cull_back_faces=True)
     assert front.tri_id is not None and back.tri_id is not None
     assert front.tri_id[100, 100] == 0 and (back.tri_id == -1).all()
+
+
+def test_update_vertices_moves_an_uploaded_mesh(renderer: Renderer) -> None:
+    # Animation re-renders one mesh with new vertex positions each frame.
+    K = Intrinsics.for_field_of_view(30.0)
+    tri = np.array([[-50, -50, 900], [50, -50, 900], [0, 50, 900]], float)
+    mesh = renderer.upload_mesh(tri, np.array([[0, 1, 2]]))
+    try:
+        renderer.update_vertices(mesh, tri - np.array([0.0, 0.0, 100.0]))
+        res = renderer.draw(mesh, K, outputs=("depth",))
+        assert res.depth_mm is not None
+        assert res.depth_mm[100, 100] == pytest.approx(800.0, abs=1e-3)
+        with pytest.raises(ValueError, match="vertices"):
+            renderer.update_vertices(mesh, tri[:2])
+    finally:
+        renderer.free_mesh(mesh)
