@@ -108,6 +108,12 @@ def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) 
     assert e["border_moved_max_mm"] <= 0.2
 
 
+@pytest.mark.xfail(strict=True, reason="pyfqmr's worst vertices (0.3-0.5 mm) sit at creases and beside the ears; "
+                                       "docs/reconstruction.md")
+def test_reduction_hausdorff(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
+    assert run[3]["reduction"]["hausdorff_mm"] <= 0.2
+
+
 def test_texture(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     _, truth, res, acc = run
     for view, t in acc["texture"].items():

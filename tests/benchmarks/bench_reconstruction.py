@@ -21,6 +21,8 @@ import numpy as np
 
 from pipeline.geometry import apply, invert
 from pipeline.recon import evaluate as ev
+from pipeline.recon.metrics import MeshDistance
+from pipeline.recon.reduce import reduction_error
 from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
 from pipeline.render import Lighting, Renderer
 from pipeline.session_format import read_session
@@ -93,9 +95,17 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         good_rm += int((~vt.spike_mask & present & removed).sum())
     out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),
                      "good_removed_fraction": good_rm / max(good, 1)}
-    red = result.report["figures"]["reduce"]
-    out["reduction"] = {k: red[k] for k in ("vertices_in", "vertices_out", "reduction", "rms_mm", "hausdorff_mm",
-                                            "border_moved_max_mm") if k in red}
+    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
+    out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
+                        "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
+                        **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
+    # the same inside the face region (the worst vertices overall sit in folds beside the ears)
+    rv_h = head_frame(result, truth, result.model.vertices)
+    d_fr = MeshDistance(result.model.vertices, result.model.faces, k=8).distance(fm.vertices[face])
+    rface = face_region(truth, rv_h)
+    d_rf = MeshDistance(fm.vertices, fm.faces, k=8).distance(result.model.vertices[rface])
+    out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
+    out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
     out["texture"] = texture_psnr(result, truth, session_root)
     return out
 
@@ -168,6 +178,25 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
     return out
 
 
+def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500) -> dict[str, float]:
+    """Rotation error of the closed-form optimum on *ideal* 3-D landmarks (the true positions of all
+    landmarks clicked in both views, plus isotropic noise of ``noise_mm`` RMS in each view): the
+    floor any landmark-only method meets with this landmark set."""
+    from pipeline.recon.register import kabsch, rotation_angle_deg
+
+    rng = np.random.default_rng(0)
+    vis = {vid.rsplit("-", 1)[0]: set(v.clicked_landmarks_px) for vid, v in truth.views.items()}
+    out = {}
+    for side in (n for n in vis if n != "front"):
+        common = sorted(vis[side] & vis["front"])
+        P = np.array([truth.landmarks_head[k] for k in common])
+        sd = noise_mm / np.sqrt(3.0)
+        e = [rotation_angle_deg(kabsch(P + rng.normal(0, sd, P.shape), P + rng.normal(0, sd, P.shape))[:3, :3])
+             for _ in range(trials)]
+        out[side] = {"landmarks": len(common), "median_deg": float(np.median(e)), "p90_deg": float(np.percentile(e, 90))}
+    return out
+
+
 def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     root = work / f"s{seed}"
     truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
@@ -190,7 +219,8 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     c = np.array([0.0, 0.0, 900.0])
     fig["motion_session"] = {"landmark_registration": ev.pose_errors(res2.registration.T_landmark, Tt, "front", c),
                              "icp_registration": ev.pose_errors(res2.registration.T_final, Tt, "front", c),
-                             "turntable_only": ev.pose_errors(res2.registration.T_turntable, Tt, "front", c)}
+                             "turntable_only": ev.pose_errors(res2.registration.T_turntable, Tt, "front", c),
+                             "ideal_landmark_bound": landmark_bound(truth2)}
     return fig
 
 
@@ -199,8 +229,7 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     import dataclasses
 
     from pipeline.recon.merge import grid_mesh
-    from pipeline.recon.metrics import MeshDistance
-    from pipeline.recon.reduce import ReduceConfig, reduce_mesh, reduction_error
+    from pipeline.recon.reduce import ReduceConfig, reduce_mesh
     from pipeline.recon.run import config_from_dict
     from simulator.head import Identity, build_head, face_layout
 
@@ -303,6 +332,7 @@ def main() -> None:
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
+        "reduction_face_hausdorff_mm_max": worst(["reduction", "face_hausdorff_mm"]),
         "border_moved_mm_max": worst(["reduction", "border_moved_max_mm"]),
         "texture_psnr_albedo_db_min": float(min(v["psnr_albedo_db"] for s in subs
                                                 for v in s["texture"].values() if isinstance(v, dict))),
