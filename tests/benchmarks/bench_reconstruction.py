@@ -193,7 +193,8 @@ def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500
         sd = noise_mm / np.sqrt(3.0)
         e = [rotation_angle_deg(kabsch(P + rng.normal(0, sd, P.shape), P + rng.normal(0, sd, P.shape))[:3, :3])
              for _ in range(trials)]
-        out[side] = {"landmarks": len(common), "median_deg": float(np.median(e)), "p90_deg": float(np.percentile(e, 90))}
+        out[side] = {"landmarks": len(common), "median_deg": float(np.median(e)),
+                     "p90_deg": float(np.percentile(e, 90))}
     return out
 
 
