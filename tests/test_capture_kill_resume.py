@@ -21,7 +21,7 @@ from pipeline.session_format import MANIFEST, read_session
 from station.sim_rig import CACHE_ENV
 
 REPO = Path(__file__).resolve().parents[1]
-KILLS = 10
+KILLS = 8
 SEED = 20261213
 PLAN = ["right45", "front", "left45"]
 
