@@ -40,6 +40,7 @@ class RegistrationConfig:
     landmark_reject_mm: float = 2.5
     min_landmark_confidence: float = 0.1
     landmark_weight_power: float = 0.0
+    landmark_hole_fit_px: int = 4
     icp: bool = True
     icp_iterations: int = 30
     icp_stride: int = 1
@@ -92,9 +93,35 @@ def sample_grid(points: F64, uv: F64) -> tuple[F64, NDArray[np.bool_]]:
     return out, ok
 
 
+def _depth_across_hole(points: F64, uv: F64, radius: int) -> F64 | None:
+    """Scanner-frame point at range pixel ``uv`` from a quadratic depth fit to the valid samples of
+    the surrounding (2r+1)² window; None if they do not surround it."""
+    h, w = points.shape[:2]
+    u0, v0 = int(round(uv[0])), int(round(uv[1]))
+    vs, us = slice(max(v0 - radius, 0), min(v0 + radius + 1, h)), slice(max(u0 - radius, 0), min(u0 + radius + 1, w))
+    vi, ui = np.mgrid[vs, us]
+    z = points[vs, us, 2]
+    ok = np.isfinite(z)
+    if ok.sum() < 12:
+        return None
+    du, dv = ui[ok] - uv[0], vi[ok] - uv[1]
+    # surrounded: valid samples on all four sides
+    if not ((du < -1).any() and (du > 1).any() and (dv < -1).any() and (dv > 1).any()):
+        return None
+    A = np.stack([np.ones_like(du), du, dv, du * du, dv * dv, du * dv], axis=1)
+    coef = np.linalg.lstsq(A, z[ok], rcond=None)[0]
+    zc = float(coef[0])
+    # the ray through uv: points are (x_n z, y_n z, z); x_n, y_n interpolate linearly in pixels
+    pn = points[vs, us][ok] / z[ok][:, None]
+    B = np.stack([np.ones_like(du), du, dv], axis=1)
+    xn = np.linalg.lstsq(B, pn[:, 0], rcond=None)[0][0]
+    yn = np.linalg.lstsq(B, pn[:, 1], rcond=None)[0][0]
+    return np.array([xn * zc, yn * zc, zc])
+
+
 def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[float, float]],
                  skipped: list[str] | None = None, min_confidence: float = 0.0,
-                 confidence: dict[str, float] | None = None) -> dict[str, F64]:
+                 confidence: dict[str, float] | None = None, hole_fit_px: int = 0) -> dict[str, F64]:
     """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
 
     A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
@@ -111,6 +138,11 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
         uv = rgb_to_range_px(np.array([[u, v]]))
         p, ok = sample_grid(mesh.points, uv)
         c, _ = sample_grid(mesh.confidence[..., None], uv)
+        if not ok[0] and hole_fit_px > 0:
+            # over a small hole (dark brow, pupil): the depth of a quadratic fitted to the samples around
+            q = _depth_across_hole(mesh.points, uv[0], hole_fit_px)
+            if q is not None:
+                p, ok, c = q[None], np.array([True]), np.array([[min_confidence]])
         if not ok[0] or c[0, 0] < min_confidence:
             if skipped is not None:
                 skipped.append(name)
@@ -196,7 +228,7 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     no_range: dict[str, list[str]] = {v: [] for v in meshes}
     lm_conf: dict[str, dict[str, float]] = {v: {} for v in meshes}
     lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence,
-                           lm_conf[v]) for v in meshes}
+                           lm_conf[v], config.landmark_hole_fit_px) for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
     rep: dict[str, object] = {}
