@@ -69,6 +69,11 @@ def run_capture(cfg: StationConfig, out_dir: Path, *, simulate: bool = False, re
 
 def _cmd(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else StationConfig()
+    if args.resume and args.views:
+        raise StationError("--views applies to a new session; a resumed session keeps its own plan and "
+                           "takes the views still missing")
+    if not args.simulate and (args.time_scale or args.motion_mm is not None):
+        raise StationError("--time-scale and --motion-mm need --simulate")
     if args.views:
         cfg = cfg.with_views([v for part in args.views for v in part.split(",") if v])
     if args.max_retakes is not None:

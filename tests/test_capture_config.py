@@ -64,3 +64,18 @@ def test_view_subset() -> None:
     assert [v.name for v in cfg.views] == ["front", "left45"]  # plan order kept
     with pytest.raises(ConfigError, match="unknown view 'back'"):
         StationConfig().with_views(["back"])
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["capture", "--resume", "x", "--views", "front"], "--views applies to a new session"),
+    (["capture", "--out", "x", "--time-scale", "5"], "need --simulate"),
+    (["capture", "--out", "x", "--views", "back"], "unknown view 'back'"),
+    (["capture", "--out", "x", "--max-retakes", "-1"], "--max-retakes must be 0 or more"),
+])
+def test_capture_argument_errors(argv: list[str], message: str, capsys: pytest.CaptureFixture[str],
+                                 tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from station.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
