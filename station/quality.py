@@ -82,7 +82,7 @@ class QualityReport:
 
     def reason(self) -> str:
         """The failed gates' reasons joined in one sentence ('' when every gate passes)."""
-        return "; ".join(g.reason for g in self.failures())
+        return "; ".join(dict.fromkeys(g.reason for g in self.failures()))
 
     def gate(self, name: str) -> GateResult:
         for g in self.gates:
@@ -280,8 +280,8 @@ def evaluate_view(range_mm: F32 | F64, rgb: NDArray[np.uint8], K: Intrinsics, fo
     """
     component, region = face_region(range_mm, K, th)
     if not component.any():
-        reason = ("no face was seen: nothing large enough in front of the scanner "
-                  "(check that the subject sits on the turntable facing the scanner)")
+        reason = ("no face was seen: nothing large enough in front of the scanner (check that the "
+                  "subject sits on the turntable facing the scanner, and the laser power)")
         nan = float("nan")
         none_seen = tuple(GateResult(n, nan, t, u, False, reason) for n, t, u in (
             ("valid_fraction", th.min_valid_fraction, ""), ("largest_hole", th.max_hole_mm2, "mm²"),

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
 from pipeline.geometry import Intrinsics
+from simulator.world import SimWorld
 from station.quality import (
     GateThresholds,
     depth_noise_mm,
@@ -133,3 +136,29 @@ def test_no_face_fails_every_gate_with_one_reason() -> None:
     assert all("no face was seen" in g.reason for g in rep.gates)
     d = rep.to_dict()
     assert d["passed"] is False and d["gates"]["standoff"]["value"] is None
+
+
+@pytest.fixture(scope="module")
+def world() -> Iterator[SimWorld]:
+    w = SimWorld(seed=0)
+    yield w
+    w.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("settings", "failing", "words"), [
+    ({}, set(), ""),
+    ({"laser_power_pct": 15.0}, {"valid_fraction", "standoff"}, "laser power"),
+    ({"focus_mm": 1400.0}, {"focus"}, "the focus is set to 1400 mm but the face is at"),
+    ({"exposure_ms": 60.0}, {"exposure"}, "over-exposed"),
+    ({"exposure_ms": 0.5}, {"exposure"}, "under-exposed"),
+])
+def test_gates_on_simulated_scans(world: SimWorld, settings: dict, failing: set, words: str) -> None:
+    """The simulator's own optics: default settings pass; bad laser, focus or exposure fail the right gate."""
+    world.set_table_angle(0.0)
+    cap = world.capture(settings)
+    again = world.capture(settings)
+    rep = evaluate_view(cap.range_mm, cap.rgb, world.intrinsics, settings.get("focus_mm", 1000.0), TH, again.range_mm)
+    assert failing <= {g.name for g in rep.failures()}
+    assert rep.passed == (not failing)
+    assert words in rep.reason()
