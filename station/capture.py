@@ -168,6 +168,8 @@ class CaptureSession:
         self.result = CaptureResult(self.root, resumed=resume)
         self._log_handler: logging.Handler | None = None
         self._plan: list[ViewPlan] = list(cfg.views)
+        self._state = "new"
+        self._recorded_devices: dict[str, str] = {}
 
     @property
     def _sc(self) -> Scanner:
@@ -188,6 +190,10 @@ class CaptureSession:
         """
         try:
             self._open_session_dir()
+            if self.resume and self._state == "complete":
+                self.ui.say(f"{self.root} is already complete ({', '.join(self.result.accepted.values())}); "
+                            "nothing to capture.")
+                return self.result
             self._preflight()
             self._open_writer()
             todo = [v for v in self._plan if v.name not in self.result.accepted]
@@ -220,6 +226,7 @@ class CaptureSession:
                 self.result.accepted[v.name] = v.id
             self.calibration = session.calibration
             self._recorded_devices = dict(session.manifest["devices"])
+            self._state = str(session.manifest["state"])
         else:
             if self.calibration is None:
                 raise StationError("no calibration: run station calibrate first and name the file in the "

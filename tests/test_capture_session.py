@@ -128,6 +128,10 @@ def test_interactive_operator_retakes_and_stops(tmp_path: Path) -> None:
     res = run_capture(fast_config(), out, simulate=True, resume=True, sim_options=FAST, ui=quiet())
     assert res.complete and res.accepted["left45"] == "left45-1"
     assert read_session(out).manifest["state"] == "complete"
+    # Resuming a complete session opens no device and changes nothing.
+    ui2 = quiet()
+    assert run_capture(fast_config(), out, simulate=True, resume=True, sim_options=FAST, ui=ui2).complete
+    assert "nothing to capture" in ui2.console.file.getvalue()  # type: ignore[attr-defined]
 
 
 @pytest.mark.slow
