@@ -255,7 +255,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     assert isinstance(tr, TextureResult)
     figures["texture"] = tr.report
     # 8. outputs
-    landmarks = timed("outputs", lambda: model_landmarks(reg, rr.vertices, rr.faces, cfg.registration.reference))
+    landmarks = timed("outputs", lambda: model_landmarks(reg, rr.vertices, rr.faces))
     model = FaceModel(rr.vertices, rr.faces, tr.uv, tr.texture, landmarks)
     report = {"session": {"id": session.session_id, "root": str(session.root),
                           "views": {v.name: v.view_id for v in views}},
@@ -279,8 +279,7 @@ def _full_mesh(er: EditResult) -> FullMesh:
     return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
 
 
-def model_landmarks(reg: Registration, vertices: F64, faces: NDArray[np.int64], reference: str
-                    ) -> dict[str, F64]:
+def model_landmarks(reg: Registration, vertices: F64, faces: NDArray[np.int64]) -> dict[str, F64]:
     """One model-frame position per landmark: the mean over the views that have it, snapped onto the mesh."""
     names = sorted({k for d in reg.landmarks_model.values() for k in d})
     if not names:
