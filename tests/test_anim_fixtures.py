@@ -93,13 +93,27 @@ def symmetric_decimate(v: F64, f: NDArray[np.int64], target: int
 @lru_cache(maxsize=4)
 def small_face(mirror: bool = True, target: int = 4000) -> tuple[F64, NDArray[np.int64], dict[str, F64],
                                                                  NDArray[np.int64]]:
-    """A decimated (symmetric when ``mirror``) face of about ``target`` triangles for quick tests."""
-    v, f, lm, _ = face_mesh(mirror=mirror)
+    """A face of about ``target`` triangles: the closed head is decimated first (no open border to
+    preserve, so no slivers), then the face is cut out. With ``mirror`` the left half is decimated and
+    mirrored, so the mesh is exactly symmetric; returns (vertices, faces, landmarks, mirror map)."""
+    ident = sample_identity(3)
+    head = build_head(symmetric(ident) if mirror else ident)
+    hv, hf = head.vertices, np.asarray(head.faces, dtype=np.int64)
+    _, full_f, _ = crop_face(hv, hf, head.landmarks)
+    head_target = int(target * len(hf) / len(full_f))
+    for _ in range(2):              # the decimation spends triangles unevenly: correct once
+        if mirror:
+            v, f, _ = symmetric_decimate(hv, hf, head_target)
+        else:
+            v, f = decimate(hv, hf, head_target)
+        cv, cf, _ = crop_face(v, f, head.landmarks)
+        head_target = int(head_target * target / len(cf))
     if mirror:
-        sv, sf, mi = symmetric_decimate(v, f, target)
-        return sv, sf, lm, mi
-    dv, df = decimate(v, f, target)
-    return dv, df, lm, np.arange(len(dv))
+        mi = np.array([int(np.argmin(np.abs(cv - p * [-1.0, 1.0, 1.0]).sum(1))) for p in cv])
+        assert np.allclose(cv[mi] * [-1.0, 1.0, 1.0], cv, atol=1e-6)
+    else:
+        mi = np.arange(len(cv))
+    return cv, cf, dict(head.landmarks), mi
 
 
 def save_test_model(out_dir: object, target: int = 2000, mirror: bool = False) -> object:

@@ -72,7 +72,8 @@ class Springs:
         self.tets = t
         self.rest = s.rest
         self.V0 = V0[keep]
-        self.kv = face.volume_kpa[t[:, 0] // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
+        # each prism is split twice (mirror symmetry), so each tetrahedron carries half the term
+        self.kv = 0.5 * face.volume_kpa[t[:, 0] // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
         nt = len(t)
         cols = t.T.ravel()
         self.Gt = sp.csr_matrix((np.ones(4 * nt), (cols, np.arange(4 * nt))), shape=(self.n, 4 * nt))

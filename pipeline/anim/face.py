@@ -69,6 +69,14 @@ class Face:
     volume_kpa: F64          # (3,) κ of the slab whose inner node layer is the index (1 cutis, 2 subcutis)
     skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
 
+    def inverted(self, x: F64) -> int:
+        """Inverted tissue elements at ``x`` (tetrahedra cut by the lip line are not tissue)."""
+        from pipeline.anim.skin import tet_volumes
+
+        v0 = tet_volumes(self.skin.rest, self.skin.tets)
+        ok = (v0 > 0.05 * np.median(np.abs(v0))) & (self.tet_scale == 1.0)
+        return int((tet_volumes(x, self.skin.tets[ok]) <= 0).sum())
+
     @property
     def n(self) -> int:
         return 3 * self.skin.nv
@@ -137,7 +145,7 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     local = frame.to_local(wv)
     lm_local = {k: frame.to_local(p) for k, p in lm.items()}
 
-    # Mobile zones (lips, lids) are never tethered; elsewhere hypodermis within the gap of bone is.
+    # Mobile zones: lips and lids.
     mouth_c = 0.25 * (lm_local["right_mouth_corner"] + lm_local["left_mouth_corner"]
                       + lm_local["upper_lip_mid"] + lm_local["lower_lip_mid"])
     mw = 0.5 * (lm_local["left_mouth_corner"][0] - lm_local["right_mouth_corner"][0])
@@ -150,21 +158,9 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
         in_lids |= ((local[:, 0] - e[0]) / (1.1 * ew)) ** 2 + ((local[:, 1] - e[1]) / (0.6 * ew)) ** 2 < 1.0
     over_bone = np.isfinite(bone) & (bone <= skin.depth + cfg.attach_gap_mm)
     mobile = in_mouth | in_lids
-    # Lips are tethered to their own jaw (upper to the maxilla, lower to the mandible) through the
-    # orbicularis and the labial mucosa, so the mouth opens with the jaw.
-    held = (over_bone & ~mobile) | in_mouth
-    tv = np.nonzero(~skin.boundary & ~skin.fold)[0]
-    attach_node = tv + 2 * nv
-    area = skin.vertex_area[tv]
-    attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
-    attach_kn = np.where(mobile[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
-    attach_kn = np.maximum(attach_kn, attach_k)
 
-    # Border nodes follow the bone (the jaw below the mouth line).
-    # Tight folds (nostril cavities) are thin slivers that would only jitter: they follow the bone too.
-    kinematic = np.tile(skin.boundary | skin.fold, 3)
     # Jaw weight: 1 below the lip line, blending to 0 over 15 mm above it (quantised to 1/8 so the
-    # rotation is evaluated once per level), only in front of the condyles.
+    # rotation is evaluated once per level), only in front of the condyles; the corners follow halfway.
     in_w, above_line = _lip_side(local, lm_local)
     stomion_y = 0.5 * (lm_local["upper_lip_mid"][1] + lm_local["lower_lip_mid"][1])
     corner_y = 0.5 * (lm_local["right_mouth_corner"][1] + lm_local["left_mouth_corner"][1])
@@ -174,8 +170,26 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     ramp *= np.clip((local[:, 2] - (lm_local["right_tragus"][2] + 15.0)) / 20.0, 0.0, 1.0)
     d_corner = np.minimum(np.linalg.norm(local[:, :2] - lm_local["right_mouth_corner"][:2], axis=1),
                           np.linalg.norm(local[:, :2] - lm_local["left_mouth_corner"][:2], axis=1))
-    ramp *= 1.0 - 0.5 * np.exp(-((d_corner / (10.0 * frame.scale)) ** 2))   # corners follow halfway
-    jaw_weight = np.tile(np.round(ramp * 8.0) / 8.0, 3)
+    ramp *= 1.0 - 0.5 * np.exp(-((d_corner / (10.0 * frame.scale)) ** 2))
+    w_v = np.round(ramp * 8.0) / 8.0
+    jaw_weight = np.tile(w_v, 3)
+
+    # Kinematic nodes follow the bone (the jaw where it carries them): the mesh border and tight
+    # folds such as the nostril cavities, thin slivers that would only jitter. The lip line is a fold
+    # too, but the lips must move.
+    fixed_v = skin.boundary | (skin.fold & ~in_mouth)
+    kinematic = np.tile(fixed_v, 3)
+
+    # Every free hypodermal node is tethered: held to bone where bone is near (and the lower lip to
+    # the mandible, through the orbicularis and the labial mucosa, so the mouth opens with the jaw),
+    # sliding on deep tissue elsewhere, always supported along the normal.
+    held = (over_bone & ~mobile) | (in_mouth & (w_v > 0))
+    tv = np.nonzero(~fixed_v)[0]
+    area = skin.vertex_area[tv]
+    attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
+    attach_kn = np.where(mobile[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
+    attach_kn = np.maximum(attach_kn, attach_k)
+    attach_node = tv + 2 * nv
 
     # Lip line: springs joining the upper and the lower lip are nearly cut so the mouth can open.
     above = above_line

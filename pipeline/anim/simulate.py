@@ -14,7 +14,6 @@ from numpy.typing import NDArray
 
 from pipeline.anim.dynamics import ImplicitEuler, StepInfo
 from pipeline.anim.face import Face
-from pipeline.anim.skin import inverted_elements
 
 F64 = NDArray[np.float64]
 FRAME_S = 1.0 / 60.0
@@ -49,7 +48,7 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
         if calm >= hold:
             break
     disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())
-    return RunResult(sim.x.copy(), steps, calm >= hold, info, inverted_elements(face.skin, sim.x), disp, traj)
+    return RunResult(sim.x.copy(), steps, calm >= hold, info, face.inverted(sim.x), disp, traj)
 
 
 def run_timeline(face: Face, keys: list[tuple[float, F64, float]], *, tail_s: float = 1.0,

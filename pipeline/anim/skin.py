@@ -58,7 +58,7 @@ class Skin:
     k0: F64                 # (S,) mN at unit strain
     mass: F64               # (3 nv,) kg
     damping: F64            # (3 nv,) 1/s
-    tets: I64               # (T, 4) tetrahedra (3 per prism, 2 prisms per triangle)
+    tets: I64               # (T, 4) tetrahedra (both 3-tet splits of each prism, 2 prisms per triangle)
     rest_sign: F64          # (T,) sign of each tetrahedron's rest volume (+1 except at tight folds)
     vertex_area: F64        # (nv,) mm², one third of the adjacent triangle areas
     boundary: NDArray[np.bool_]  # (nv,) vertex lies on the open mesh border
@@ -128,13 +128,33 @@ def safe_depth(v: F64, n: F64, edges: I64, depth: F64, fraction: float = 0.6) ->
 
 
 def prism_tets(f: I64, nv: int) -> I64:
-    """Three tetrahedra per prism (bottom a,b,c on layer l+1, top on layer l), both slabs."""
+    """Tetrahedra of every prism (inner a,b,c on layer l+1, outer A,B,C on layer l), both slabs.
+
+    A prism splits into three tetrahedra in a way that depends on the vertex order, so mirrored
+    triangles would split differently; both splits (a,b,c) and (a,c,b) are kept, six tetrahedra per
+    prism, so the volume term and the inversion check are mirror symmetric."""
     tets = []
     for lo in (1, 2):                      # slab between layer lo-1 (outer) and lo (inner)
         a, b, c = (f[:, k] + lo * nv for k in range(3))
         A, B, C = (f[:, k] + (lo - 1) * nv for k in range(3))
         tets += [np.stack(t, 1) for t in ((a, b, c, A), (b, c, A, B), (c, A, B, C))]
+        # the split of the order (a, c, b), first two vertices swapped to keep the orientation
+        tets += [np.stack(t, 1) for t in ((c, a, b, A), (b, c, A, C), (A, b, C, B))]
     return np.concatenate(tets)
+
+
+def _fold_vertices(rest: F64, f: I64, nv: int) -> NDArray[np.bool_]:
+    """Vertices of prisms whose inner triangle has turned against the outer one (split independent)."""
+    bad = np.zeros(nv, dtype=bool)
+    for lo in (1, 2):
+        o = rest[f + (lo - 1) * nv]
+        i = rest[f + lo * nv]
+        no = np.cross(o[:, 1] - o[:, 0], o[:, 2] - o[:, 0])
+        ni = np.cross(i[:, 1] - i[:, 0], i[:, 2] - i[:, 0])
+        turned = (no * ni).sum(1) <= 0.1 * np.linalg.norm(no, axis=1) * np.linalg.norm(ni, axis=1)
+        below = (((o - i) * no[:, None, :]).sum(2) > 0).all(1)
+        bad[np.unique(f[turned | ~below])] = True
+    return bad
 
 
 def tet_volumes(x: F64, tets: I64) -> F64:
@@ -173,10 +193,9 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
     fold = np.zeros(nv, dtype=bool)
     for _ in range(4):
-        bad = vol <= 0
-        if not bad.any():
+        verts = np.nonzero(_fold_vertices(rest, f, nv))[0]
+        if not len(verts):
             break
-        verts = np.unique(tets[bad] % nv)
         fold[verts] = True
         depth[verts] = np.maximum(0.5 * depth[verts], MIN_DEPTH_MM)
         rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
@@ -223,7 +242,7 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
 
     node_vol = np.zeros(3 * nv)
     for k in range(4):
-        np.add.at(node_vol, tets[:, k], np.abs(vol) / 4.0)
+        np.add.at(node_vol, tets[:, k], np.abs(vol) / 8.0)         # two splits: each counts half
     # Nodes of slivers at tight folds (nostrils) would carry almost no mass and stiffness and jitter;
     # a floor of a fifth of the median node mass changes the total by well under 1 %.
     mass = DENSITY_KG_MM3 * node_vol

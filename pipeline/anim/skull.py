@@ -38,7 +38,7 @@ ELLIPSOIDS: dict[str, tuple[tuple[float, float, float], tuple[float, float, floa
     "left_ramus": ((50.0, -45.0, 15.0), (7.0, 38.0, 16.0), True),
 }
 CONDYLE_AXIS_POINT = np.array([0.0, -3.0, 10.0])    # on the line through both condyles (x direction)
-JAW_MAX_DEG = 16.0                                   # jaw opening at jaw activation 1 (AU27-like)
+JAW_MAX_DEG = 12.0                                   # jaw opening at jaw activation 1 (AU27-like)
 
 # The average face's skin landmarks in the canonical frame (mm), used to fit the skull.
 AVERAGE_LANDMARKS: dict[str, tuple[float, float, float]] = {

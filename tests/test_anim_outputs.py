@@ -1,0 +1,104 @@
+"""station animate outputs: a valid glTF 2.0 binary with texture, morph targets and animation, renders,
+an APNG of the dynamics, a complete summary; clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.anim.animate import animate_model
+from pipeline.anim.gltf import accessor_array, read_glb
+from station.cli import main
+from tests.test_anim_fixtures import save_test_model
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+    root = tmp_path_factory.mktemp("anim")
+    save_test_model(root / "model", 1200)
+    tl = root / "timeline.json"
+    tl.write_text(json.dumps({"keyframes": [{"time_s": 0.0}, {"time_s": 0.2, "aus": {"12": 1.0, "6": 0.5}},
+                                            {"time_s": 0.4, "aus": {"26": 1.0}}]}))
+    summary = animate_model(root / "model", root / "out", ("happiness", "surprise"), timeline=tl, max_steps=60)
+    return root, summary
+
+
+@pytest.mark.slow
+def test_glb_is_valid_gltf2_with_texture_targets_and_animation(result: tuple[Path, dict[str, object]]) -> None:
+    root, _ = result
+    doc, binchunk = read_glb((root / "out" / "face_animated.glb").read_bytes())
+    assert doc["asset"]["version"] == "2.0"
+    assert doc["nodes"][0]["scale"] == [0.001, 0.001, 0.001]
+    prim = doc["meshes"][0]["primitives"][0]
+    pos = accessor_array(doc, binchunk, prim["attributes"]["POSITION"])
+    acc = doc["accessors"][prim["attributes"]["POSITION"]]
+    assert np.allclose(pos.min(0), acc["min"]) and np.allclose(pos.max(0), acc["max"])
+    idx = accessor_array(doc, binchunk, prim["indices"])
+    assert idx.max() < len(pos) and len(idx) % 3 == 0
+    for view in doc["bufferViews"]:
+        assert view["byteOffset"] % 4 == 0 and view["byteOffset"] + view["byteLength"] <= len(binchunk)
+        if "byteStride" in view:
+            assert view["byteStride"] % 4 == 0 and 4 <= view["byteStride"] <= 252
+    names = doc["meshes"][0]["extras"]["targetNames"]
+    assert names[:2] == ["happiness", "surprise"]
+    assert len(prim["targets"]) == len(names) == len(doc["meshes"][0]["weights"])
+    model_v = np.array([[float(c) for c in ln.split()[1:4]] for ln in
+                        (root / "model" / "face.obj").read_text().splitlines() if ln.startswith("v ")])
+    assert np.allclose(pos, model_v, atol=1e-3)
+    deltas = [accessor_array(doc, binchunk, t["POSITION"]) for t in prim["targets"][:2]]
+    for d, t in zip(deltas, prim["targets"][:2], strict=True):
+        a = doc["accessors"][t["POSITION"]]
+        assert np.allclose(d.min(0), a["min"]) and np.allclose(d.max(0), a["max"])
+        assert 1.0 < np.abs(d).max() < 40.0               # the expression moved the face, sanely
+    anim = doc["animations"][0]
+    inp = doc["accessors"][anim["samplers"][0]["input"]]
+    out = doc["accessors"][anim["samplers"][0]["output"]]
+    assert out["count"] == inp["count"] * len(names)
+    assert anim["channels"][0]["target"] == {"node": 0, "path": "weights"}
+    img = doc["images"][0]
+    view = doc["bufferViews"][img["bufferView"]]
+    png = binchunk[view["byteOffset"]: view["byteOffset"] + view["byteLength"]]
+    assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR) is not None
+
+
+@pytest.mark.slow
+def test_renders_and_apng(result: tuple[Path, dict[str, object]]) -> None:
+    root, summary = result
+    out = root / "out"
+    for name in ("neutral", "happiness", "surprise"):
+        img = cv2.imread(str(out / f"expression_{name}.png"))
+        assert img is not None and img.shape[1] == 2 * img.shape[0]
+        assert (img < 250).mean() > 0.1                     # the face is in the picture
+    neutral = cv2.imread(str(out / "expression_neutral.png")).astype(int)
+    happy = cv2.imread(str(out / "expression_happiness.png")).astype(int)
+    assert np.abs(neutral - happy).mean() > 0.05
+    data = (out / "dynamics.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    off, kinds, frames = 8, [], 0
+    while off < len(data):
+        (n,) = struct.unpack(">I", data[off:off + 4])
+        kind = data[off + 4:off + 8]
+        crc = struct.unpack(">I", data[off + 8 + n:off + 12 + n])[0]
+        assert crc == zlib.crc32(data[off + 4:off + 8 + n]) & 0xFFFFFFFF
+        kinds.append(kind)
+        frames += kind == b"fcTL"
+        off += 12 + n
+    assert kinds[1] == b"acTL" and kinds[-1] == b"IEND" and frames > 5
+    assert (out / "animation.json").is_file() and summary["files"]
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["animate", str(tmp_path / "nope"), "--expression", "happiness", "--out", str(tmp_path / "o")]) == 2
+    assert "missing face.obj" in capsys.readouterr().err
+    save_test_model(tmp_path / "m", 600)
+    bad = tmp_path / "t.json"
+    bad.write_text('{"keyframes": [{"time_s": 0, "aus": {"12": 3}}]}')
+    assert main(["animate", str(tmp_path / "m"), "--timeline", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "outside 0..1" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "animation.json").exists()
