@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from drivers.scanner_protocol import DEFAULT_SETTINGS, SETTING_LIMITS
 from station.errors import StationError
 from station.quality import GateThresholds
 
@@ -30,18 +31,12 @@ class ViewPlan:
 
 DEFAULT_VIEWS: tuple[ViewPlan, ...] = (ViewPlan("right45", 45.0), ViewPlan("front", 0.0), ViewPlan("left45", -45.0))
 
-# Scan-setting keys and their allowed ranges (docs/architecture.md, "Scan settings").
-SETTING_RANGES: dict[str, tuple[float, float]] = {
-    "laser_power_pct": (0.0, 100.0),
-    "focus_mm": (600.0, 2500.0),
-    "fov_deg": (5.0, 60.0),
-    "exposure_ms": (0.1, 1000.0),
-    "gain_db": (0.0, 48.0),
-}
+# Scan-setting keys and their allowed ranges are the device's own (docs/scanner-protocol.md).
+SETTING_RANGES = SETTING_LIMITS
 
 
 def default_scan_settings() -> dict[str, float]:
-    return {"laser_power_pct": 60.0, "focus_mm": 1000.0, "fov_deg": 24.0, "exposure_ms": 8.0, "gain_db": 0.0}
+    return dict(DEFAULT_SETTINGS)
 
 
 @dataclass(frozen=True)
