@@ -31,11 +31,8 @@ class ViewPlan:
 
 DEFAULT_VIEWS: tuple[ViewPlan, ...] = (ViewPlan("right45", 45.0), ViewPlan("front", 0.0), ViewPlan("left45", -45.0))
 
-# Scan-setting keys and their allowed ranges are the device's own (docs/scanner-protocol.md).
-SETTING_RANGES = SETTING_LIMITS
-
-
 def default_scan_settings() -> dict[str, float]:
+    """The scanner's power-up settings; their keys and limits are the device's own (docs/scanner-protocol.md)."""
     return dict(DEFAULT_SETTINGS)
 
 
@@ -117,9 +114,9 @@ def _settings(where: str, v: Any) -> dict[str, float]:
         raise ConfigError(f"{where} must be an object")
     out = default_scan_settings()
     for k, x in v.items():
-        if k not in SETTING_RANGES:
-            raise ConfigError(f"{where}: unknown setting {k!r} (known: {', '.join(SETTING_RANGES)})")
-        lo, hi = SETTING_RANGES[k]
+        if k not in SETTING_LIMITS:
+            raise ConfigError(f"{where}: unknown setting {k!r} (known: {', '.join(SETTING_LIMITS)})")
+        lo, hi = SETTING_LIMITS[k]
         out[k] = _num(f"{where}.{k}", x, lo, hi)
     return out
 
