@@ -25,8 +25,8 @@ from pipeline.geometry import Intrinsics, T_scanner_from_model, invert
 from pipeline.recon.cache import StageCache, hash_array
 from pipeline.recon.edit import EditConfig, EditResult, boundary_components, close_small_loops, edit_grid
 from pipeline.recon.errors import LandmarkError, ReconstructionError, ViewDataError
+from pipeline.recon.lift import LiftConfig, lift_landmarks
 from pipeline.recon.merge import MergeConfig, MergeResult, grid_mesh, merge_views
-from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.outputs import glb_bytes, ply_bytes
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
@@ -54,6 +54,7 @@ class ReconConfig:
     edit: EditConfig = field(default_factory=EditConfig)
     reduce: ReduceConfig = field(default_factory=ReduceConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
+    landmarks: LiftConfig = field(default_factory=LiftConfig)
     report_images: bool = True
     reduction_figures: bool = True
     reduction_figures_stride: int = 4
@@ -255,7 +256,8 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     assert isinstance(tr, TextureResult)
     figures["texture"] = tr.report
     # 8. outputs
-    landmarks = timed("outputs", lambda: model_landmarks(reg, rr.vertices, rr.faces))
+    landmarks, figures["landmarks"] = timed("landmarks", lambda: lift_landmarks(
+        meshes, lms, reg.T_final, K, fm.vertices, fm.faces, rr.vertices, rr.faces, cfg.landmarks))
     model = FaceModel(rr.vertices, rr.faces, tr.uv, tr.texture, landmarks)
     report = {"session": {"id": session.session_id, "root": str(session.root),
                           "views": {v.name: v.view_id for v in views}},
@@ -277,16 +279,6 @@ def _full_mesh(er: EditResult) -> FullMesh:
     v2, f2, n_closed = close_small_loops(v, f)
     er.report["small_loops_closed"] = n_closed
     return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
-
-
-def model_landmarks(reg: Registration, vertices: F64, faces: NDArray[np.int64]) -> dict[str, F64]:
-    """One model-frame position per landmark: the mean over the views that have it, snapped onto the mesh."""
-    names = sorted({k for d in reg.landmarks_model.values() for k in d})
-    if not names:
-        return {}
-    pts = np.array([np.mean([d[k] for d in reg.landmarks_model.values() if k in d], axis=0) for k in names])
-    snapped, _, _ = MeshDistance(vertices, faces).closest(pts)
-    return dict(zip(names, snapped, strict=True))
 
 
 def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics,
