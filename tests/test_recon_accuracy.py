@@ -144,6 +144,36 @@ def test_outputs_and_report(run: tuple[Path, SessionTruth, ReconResult, dict[str
     lm_h = head_frame(res, truth, np.array(list(model.landmarks.values())))
     err = [np.linalg.norm(p - truth.landmarks_head[n]) for n, p in zip(model.landmarks, lm_h, strict=True)]
     assert np.median(err) < 1.5
+    # every landmark clicked in any view is in landmarks.json, with how it was lifted in report.json
+    clicked = {n for v in truth.views.values() for n in v.clicked_landmarks_px}
+    assert set(model.landmarks) == clicked
+    how = rep["figures"]["landmarks"]
+    assert how["not_lifted"] == [] and set(how["landmarks"]) == clicked
+    assert how["methods"]["range"] > 0 and how["methods"]["ray"] > 0
+
+
+# landmarks the range data cannot give (dark pupils, the menton under the chin, tragi at the scan border)
+RAY_CAST_LANDMARKS = ("right_pupil", "left_pupil", "menton", "right_tragus", "left_tragus")
+
+
+def test_landmarks_without_range_are_ray_cast(tmp_path: Path) -> None:
+    """Exact clicks (no click noise), so the error is the lifting's own: every landmark within 2 mm of
+    the truth, those without a range sample in some view included (bench: 1 px clicks, 3 subjects)."""
+    root = tmp_path / "session"
+    truth = write_simulated_session(root, seed=1, noise_sigma_mm=0.1, landmark_noise_px=0.0)
+    res = reconstruct(read_session(root), tmp_path / "out",
+                      ReconConfig(report_images=False, reduction_figures=False), use_cache=False)
+    lm = res.model.landmarks
+    how = res.report["figures"]["landmarks"]["landmarks"]
+    assert {n for v in truth.views.values() for n in v.clicked_landmarks_px} == set(lm)
+    cast = [n for n in RAY_CAST_LANDMARKS if any(c["method"] != "range" for c in how[n]["views"].values())]
+    assert {"right_pupil", "left_pupil"} <= set(cast)  # the pupils give no laser return
+    names = list(lm)
+    err = np.linalg.norm(head_frame(res, truth, np.array([lm[n] for n in names]))
+                         - np.array([truth.landmarks_head[n] for n in names]), axis=1)
+    errs = dict(zip(names, err, strict=True))
+    assert max(errs[n] for n in RAY_CAST_LANDMARKS) <= 2.0, {n: round(errs[n], 2) for n in RAY_CAST_LANDMARKS}
+    assert np.median(err) <= 0.5
 
 
 def test_changed_parameter_recomputes_only_downstream(

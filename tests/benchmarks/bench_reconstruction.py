@@ -198,6 +198,24 @@ def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500
     return out
 
 
+LIFT_NAMES = ("right_pupil", "left_pupil", "menton", "right_tragus", "left_tragus")
+
+
+def landmark_errors(result: ReconResult, truth: SessionTruth) -> dict[str, Any]:
+    """Distance (mm) of every landmark in landmarks.json from the true one, and how it was lifted."""
+    lm = result.model.landmarks
+    how = result.report["figures"]["landmarks"]["landmarks"]
+    names = list(lm)
+    err = np.linalg.norm(head_frame(result, truth, np.array([lm[n] for n in names]))
+                         - np.array([truth.landmarks_head[n] for n in names]), axis=1)
+    clicked = {n for v in truth.views.values() for n in v.clicked_landmarks_px}
+    return {"clicked": len(clicked), "in_landmarks_json": len(set(lm) & clicked),
+            "median_mm": float(np.median(err)), "p90_mm": float(np.percentile(err, 90)), "max_mm": float(err.max()),
+            "without_range": {n: {"error_mm": float(e), "combined": how[n]["combined"],
+                                  "methods": {v: c["method"] for v, c in how[n]["views"].items()}}
+                              for n, e in zip(names, err, strict=True) if n in LIFT_NAMES}}
+
+
 def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     root = work / f"s{seed}"
     truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
@@ -209,6 +227,14 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     fig = accuracy(res, truth, root)
     fig["wall_s"] = wall
     fig["times_s"] = res.report["times_s"]
+    fig["landmarks_1px_clicks"] = landmark_errors(res, truth)
+    # the lifting's own error: exact clicks
+    root0 = work / f"e{seed}"
+    truth0 = write_simulated_session(root0, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=0.0)
+    res0 = reconstruct(read_session(root0), work / f"oute{seed}", ReconConfig(report_images=False,
+                                                                              reduction_figures=False),
+                       use_cache=False)
+    fig["landmarks_exact_clicks"] = landmark_errors(res0, truth0)
     # landmark-only registration with head motion between views and ≈1 mm clicks (1.5 RGB px at 0.67 mm/px)
     root2 = work / f"m{seed}"
     truth2 = write_simulated_session(root2, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.5,
@@ -340,6 +366,12 @@ def main() -> None:
         "texture_psnr_lit_db_min": float(min(v["psnr_lit_db"] for s in subs
                                              for v in s["texture"].values() if isinstance(v, dict))),
         "untextured_triangles_max": worst(["texture", "triangles_untextured"]),
+        "landmarks_missing_max": float(max(s[k]["clicked"] - s[k]["in_landmarks_json"] for s in subs
+                                           for k in ("landmarks_1px_clicks", "landmarks_exact_clicks"))),
+        "landmark_error_1px_median_mm_max": worst(["landmarks_1px_clicks", "median_mm"]),
+        "landmark_error_1px_max_mm": worst(["landmarks_1px_clicks", "max_mm"]),
+        "landmark_error_exact_median_mm_max": worst(["landmarks_exact_clicks", "median_mm"]),
+        "landmark_error_exact_max_mm": worst(["landmarks_exact_clicks", "max_mm"]),
         "wall_s_max": worst(["wall_s"]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
