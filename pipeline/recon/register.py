@@ -39,7 +39,8 @@ class RegistrationConfig:
     max_landmark_rms_mm: float = 6.0
     landmark_reject_mm: float = 2.5
     min_landmark_confidence: float = 0.1
-    landmark_weight_power: float = 0.0
+    landmark_weights: str = "sensitivity"  # 1 / (click sensitivity² in both views); or "confidence"
+    landmark_weight_power: float = 0.0  # with "confidence": weight = (confidence product) ** power
     landmark_hole_fit_px: int = 4
     icp: bool = True
     icp_iterations: int = 30
@@ -121,7 +122,8 @@ def _depth_across_hole(points: F64, uv: F64, radius: int) -> F64 | None:
 
 def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[float, float]],
                  skipped: list[str] | None = None, min_confidence: float = 0.0,
-                 confidence: dict[str, float] | None = None, hole_fit_px: int = 0) -> dict[str, F64]:
+                 confidence: dict[str, float] | None = None, hole_fit_px: int = 0,
+                 sensitivity: dict[str, float] | None = None) -> dict[str, F64]:
     """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
 
     A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
@@ -150,6 +152,11 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
         out[name] = p[0]
         if confidence is not None:
             confidence[name] = float(c[0, 0])
+        if sensitivity is not None:
+            # how far the point moves per RGB pixel of click error (±1 px); large on slopes seen obliquely
+            q, okq = sample_grid(mesh.points, uv + np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]]))
+            dq = np.linalg.norm(q[okq] - p[0], axis=1)
+            sensitivity[name] = float(np.sqrt(np.mean(dq**2))) if okq.sum() >= 2 else np.inf
     return out
 
 
@@ -219,6 +226,23 @@ def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
                             "about their line is undetermined; add a landmark off that line")
 
 
+def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationConfig,
+                    inliers: NDArray[np.bool_] | None = None) -> tuple[F64, dict[str, float], F64, F64, F64]:
+    """Eq. 1–3 on corresponding model-frame landmarks src → dst (N, 3) mm: the landmarks outside the
+    best 3-landmark consensus are dropped (unless ``inliers`` is given), then Powell's minimum.
+
+    Returns (M 4×4, Powell info, the kept src, dst and their weights)."""
+    # a landmark on a steep slope seen obliquely lands far off: keep the largest consensus set
+    keep = consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks) if inliers is None \
+        else inliers
+    # weight: how reliably each landmark's 3-D point follows from its click in both views;
+    # one pixel of click error moves a point further on a slope seen obliquely
+    sens = config.landmark_weights == "sensitivity"
+    w = confidence[keep] if sens else confidence[keep] ** config.landmark_weight_power
+    M, info = powell_landmarks(src[keep], dst[keep], w)
+    return M, info, src[keep], dst[keep], w
+
+
 def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
                        T_init: dict[str, F64], config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
     """Landmark registration of every view onto the reference view, in the model frame."""
@@ -227,8 +251,9 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         raise RegistrationError(f"reference view {ref} is missing from the session")
     no_range: dict[str, list[str]] = {v: [] for v in meshes}
     lm_conf: dict[str, dict[str, float]] = {v: {} for v in meshes}
+    lm_sens: dict[str, dict[str, float]] = {v: {} for v in meshes}
     lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence,
-                           lm_conf[v], config.landmark_hole_fit_px) for v in meshes}
+                           lm_conf[v], config.landmark_hole_fit_px, lm_sens[v]) for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
     rep: dict[str, object] = {}
@@ -244,16 +269,21 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         src = apply(T_init[v], np.array([lm3[v][k] for k in common]))
         dst = np.array([ref_model[k] for k in common])
         _check_spread(v, common, dst, config.collinear_ratio)
-        # a landmark on a steep slope seen obliquely lands far off: keep the largest consensus set
+        if config.landmark_weights == "sensitivity":
+            # inverse variance of the 3-D difference under click noise in both views (hole fits: 3 mm/px)
+            var = np.array([min(lm_sens[v].get(k, 3.0), 3.0) ** 2 + min(lm_sens[ref].get(k, 3.0), 3.0) ** 2
+                            for k in common])
+            conf = 1.0 / np.maximum(var, 0.5)
+        elif config.landmark_weights == "confidence":
+            conf = np.array([lm_conf[v][k] * lm_conf[ref][k] for k in common])
+        else:
+            raise RegistrationError(f"registration.landmark_weights must be 'sensitivity' or 'confidence', "
+                                    f"got {config.landmark_weights!r}")
         bad = ~consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks)
         dropped = [k for k, b in zip(common, bad, strict=True) if b]
         common = [k for k, b in zip(common, bad, strict=True) if not b]
-        src, dst = src[~bad], dst[~bad]
-        _check_spread(v, common, dst, config.collinear_ratio)
-        # weight: how reliably each landmark's 3-D point follows from its click in both views
-        # (incidence and distance to holes); 1 mm of click error moves a point further on a slope
-        w = np.array([lm_conf[v][k] * lm_conf[ref][k] for k in common]) ** config.landmark_weight_power
-        M, info = powell_landmarks(src, dst, w)
+        _check_spread(v, common, dst[~bad], config.collinear_ratio)
+        M, info, src, dst, w = solve_landmarks(src, dst, conf, config, ~bad)
         K = kabsch(src, dst, w)
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
         if not info["converged"] or rms > config.max_landmark_rms_mm:

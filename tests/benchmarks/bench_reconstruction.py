@@ -216,6 +216,43 @@ def landmark_errors(result: ReconResult, truth: SessionTruth) -> dict[str, Any]:
                               for n, e in zip(names, err, strict=True) if n in LIFT_NAMES}}
 
 
+def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: float = 1.0,
+                           trials: int = 100) -> dict[str, Any]:
+    """The issue's condition as stated: landmark-only registration (the pipeline's consensus + Powell,
+    from the turntable start) on the true 3-D landmarks of each view, every point perturbed by
+    ``noise_mm`` RMS (isotropic); all landmarks clicked in both views. Median and p90 over trials."""
+    from pipeline.geometry import T_scanner_from_model
+    from pipeline.recon.register import RegistrationConfig, solve_landmarks
+
+    s = read_session(session_root)
+    cal = s.calibration
+    cfg = RegistrationConfig()
+    rng = np.random.default_rng(0)
+    T0 = {v.name: invert(T_scanner_from_model(v.measured_angle_deg, np.asarray(cal.axis_point_mm),
+                                              np.asarray(cal.axis_direction))) for v in s.accepted_views()}
+    tv = {vid.rsplit("-", 1)[0]: v for vid, v in truth.views.items()}
+    Tt = true_poses(truth)
+    c = np.array([0.0, 0.0, 900.0])
+    out: dict[str, Any] = {}
+    for side in (n for n in tv if n != "front"):
+        common = sorted(set(tv[side].clicked_landmarks_px) & set(tv["front"].clicked_landmarks_px))
+        P = np.array([truth.landmarks_head[k] for k in common])
+        Ps, Pf = apply(tv[side].T_scanner_from_head, P), apply(tv["front"].T_scanner_from_head, P)
+        sd = noise_mm / np.sqrt(3.0)
+        rot, tr = [], []
+        for _ in range(trials):
+            src = apply(T0[side], Ps + rng.normal(0, sd, P.shape))
+            dst = apply(T0["front"], Pf + rng.normal(0, sd, P.shape))
+            M, _, _, _, _ = solve_landmarks(src, dst, np.ones(len(P)), cfg)
+            e = ev.pose_errors({"front": T0["front"], side: M @ T0[side]}, Tt, "front", c)[side]
+            rot.append(e["rotation_deg"])
+            tr.append(e["translation_mm"])
+        out[side] = {"landmarks": len(common), "rotation_deg_median": float(np.median(rot)),
+                     "rotation_deg_p90": float(np.percentile(rot, 90)),
+                     "translation_mm_median": float(np.median(tr)), "translation_mm_p90": float(np.percentile(tr, 90))}
+    return out
+
+
 def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     root = work / f"s{seed}"
     truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
@@ -247,7 +284,8 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     fig["motion_session"] = {"landmark_registration": ev.pose_errors(res2.registration.T_landmark, Tt, "front", c),
                              "icp_registration": ev.pose_errors(res2.registration.T_final, Tt, "front", c),
                              "turntable_only": ev.pose_errors(res2.registration.T_turntable, Tt, "front", c),
-                             "ideal_landmark_bound": landmark_bound(truth2)}
+                             "ideal_landmark_bound": landmark_bound(truth2),
+                             "landmark_only_1mm_3d_noise": landmark_only_3d_noise(truth2, root2)}
     return fig
 
 
