@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.geometry import apply, invert
+from pipeline.geometry import apply, invert, range_to_points
 from pipeline.recon import evaluate as ev
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.reduce import reduction_error
@@ -83,6 +83,8 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     # spikes: the stage's removals against the injected ones
     s = read_session(session_root)
     det, inj, good, good_rm = 0, 0, 0, 0
+    off_surface: list[np.ndarray] = []
+    caught: list[np.ndarray] = []
     for vid, vt in truth.views.items():
         name = vid.rsplit("-", 1)[0]
         removed = result.spike_masks[name]
@@ -93,8 +95,21 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         det += int((vt.spike_mask & present & gone).sum())
         good += int((~vt.spike_mask & present).sum())
         good_rm += int((~vt.spike_mask & present & removed).sum())
+        # how far each spiked sample lies off the true surface (the spike is displaced along its ray;
+        # at grazing incidence most of that displacement stays within the surface's noise band)
+        sp = vt.spike_mask & present
+        pts = apply(invert(vt.T_scanner_from_head), range_to_points(rng, vt.K_range)[sp])
+        off_surface.append(np.abs(ev.signed_offsets(pts, truth.vertices_head, truth.faces)))
+        caught.append(gone[sp])
+    off, got = np.concatenate(off_surface), np.concatenate(caught)
     out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),
-                     "good_removed_fraction": good_rm / max(good, 1)}
+                     "good_removed_fraction": good_rm / max(good, 1),
+                     "by_distance_off_surface_mm": {
+                         f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
+                                        else None}
+                         for lo, hi in ((0.0, 0.4), (0.4, 1.0), (1.0, 2.0), (2.0, 5.0))
+                         for k in [(off >= lo) & (off < hi)]},
+                     "above_4sigma_removed_fraction": float(got[off >= 0.4].mean())}
     red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
     out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
                         "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
@@ -106,6 +121,7 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     d_rf = MeshDistance(fm.vertices, fm.faces, k=8).distance(result.model.vertices[rface])
     out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
     out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
+    out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
     out["texture"] = texture_psnr(result, truth, session_root)
     return out
 
@@ -385,6 +401,14 @@ def main() -> None:
 
     out["summary"] = {
         "landmark_rotation_deg_max": worst_views(["motion_session", "landmark_registration"], "rotation_deg"),
+        "landmark_1mm_3d_noise_rotation_deg_median_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "rotation_deg_median"),
+        "landmark_1mm_3d_noise_rotation_deg_p90_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "rotation_deg_p90"),
+        "landmark_1mm_3d_noise_translation_mm_median_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "translation_mm_median"),
+        "landmark_1mm_3d_noise_translation_mm_p90_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "translation_mm_p90"),
         "landmark_translation_mm_max": worst_views(["motion_session", "landmark_registration"], "translation_mm"),
         "icp_rotation_deg_max": worst_views(["icp_registration"], "rotation_deg"),
         "icp_translation_mm_max": worst_views(["icp_registration"], "translation_mm"),
@@ -394,10 +418,12 @@ def main() -> None:
         "filled_outside_nostrils_rms_mm_max": worst(["filled_patches_outside_nostrils", "rms_mm"]),
         "interior_holes_max": worst(["interior_holes"]),
         "spikes_removed_min": float(min(s["spikes"]["removed_fraction"] for s in subs)),
+        "spikes_above_4sigma_removed_min": float(min(s["spikes"]["above_4sigma_removed_fraction"] for s in subs)),
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
         "reduction_face_hausdorff_mm_max": worst(["reduction", "face_hausdorff_mm"]),
+        "reduction_face_p999_mm_max": worst(["reduction", "face_p999_mm"]),
         "border_moved_mm_max": worst(["reduction", "border_moved_max_mm"]),
         "texture_psnr_albedo_db_min": float(min(v["psnr_albedo_db"] for s in subs
                                                 for v in s["texture"].values() if isinstance(v, dict))),
