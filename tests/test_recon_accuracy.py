@@ -65,7 +65,8 @@ def test_merged_surface_p99(run: tuple[Path, SessionTruth, ReconResult, dict[str
 
 def test_wrinkle_survives(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     _, truth, res, _ = run
-    ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in truth.identity.items()})
+    ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v)  # type: ignore[arg-type]
+                        for k, v in truth.identity.items()})
     flat = build_head(ident.replace(wrinkle_depth_mm=0.0))
     wy = face_layout(ident).wrinkle_y
     vh = head_frame(res, truth, res.full_mesh.vertices)
@@ -104,8 +105,8 @@ def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) 
     red = res.report["figures"]["reduce"]
     assert abs(red["reduction"] - 0.70) < 0.01
     e = reduction_error(res.full_mesh.vertices, res.full_mesh.faces, res.model.vertices, res.model.faces)
-    assert e["rms_mm"] <= 0.03
-    assert e["border_moved_max_mm"] <= 0.2
+    assert float(e["rms_mm"]) <= 0.03  # type: ignore[arg-type]
+    assert float(e["border_moved_max_mm"]) <= 0.2  # type: ignore[arg-type]
 
 
 @pytest.mark.xfail(strict=True, reason="pyfqmr's worst vertices (0.3-0.5 mm) sit at creases and beside the ears; "

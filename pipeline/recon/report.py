@@ -154,6 +154,19 @@ def _markdown(rep: dict[str, Any], files: dict[str, str]) -> str:
           + (f" Reduced vs full: RMS {_fmt(red['rms_mm'])} mm, Hausdorff {_fmt(red['hausdorff_mm'])} mm, border "
              f"moved ≤ {_fmt(red['border_moved_max_mm'])} mm." if "rms_mm" in red else ""),
           "Triangles coloured by area (blue small, red large).", "", f"![reduced]({files['reduced']})", ""]
+    lm = fig.get("landmarks")
+    if lm:
+        L += ["## Landmarks (landmarks.json)", "",
+              "Lifted by the range sample under the click, or (no range there) by casting the pixel's ray "
+              "into the final surface; views combined by click sensitivity (mm per pixel).", "",
+              "| landmark | combined | per view: method (mm/px) |", "|---|---|---|"]
+        for n, d in lm["landmarks"].items():
+            per = ", ".join(f"{v}: {c['method']} ({_fmt(c['click_sensitivity_mm_per_px'])})"
+                            for v, c in d["views"].items())
+            L.append(f"| {n} | {d['combined']} ({', '.join(d['used'])}) | {per} |")
+        if lm["not_lifted"]:
+            L += ["", f"Not lifted (no surface near the click in any view): {', '.join(lm['not_lifted'])}."]
+        L += [""]
     tx = fig["texture"]
     L += ["## 7. Texture", "", ", ".join(f"{k}: {_fmt(v)}" for k, v in tx.items()), ""]
     L += [f"![{k}]({v})" for k, v in files.items() if k.startswith("textured_")]

@@ -194,7 +194,7 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
     return out
 
 
-def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500) -> dict[str, float]:
+def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500) -> dict[str, dict[str, float]]:
     """Rotation error of the closed-form optimum on *ideal* 3-D landmarks (the true positions of all
     landmarks clicked in both views, plus isotropic noise of ``noise_mm`` RMS in each view): the
     floor any landmark-only method meets with this landmark set."""
@@ -317,7 +317,8 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     root = work / f"a{seed}"
     truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
     session = read_session(root)
-    ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in truth.identity.items()})
+    ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v)  # type: ignore[arg-type]
+                        for k, v in truth.identity.items()})
     flat = build_head(ident.replace(wrinkle_depth_mm=0.0))
     wy = face_layout(ident).wrinkle_y
     out: dict[str, Any] = {"merge": {}, "registration": {}, "reduction": {}}
@@ -343,7 +344,7 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     c = np.array([0.0, 0.0, 900.0])
     for name, doc in {"joint, all pairs (default)": {}, "each side view to front only": {"sequential": True}}.items():
         base = ReconConfig()
-        rcfg = dataclasses.replace(base.registration, **({"icp_pairs": "reference"} if doc else {}))
+        rcfg = dataclasses.replace(base.registration, icp_pairs="reference" if doc else "all")
         r = reconstruct(session, work / f"abl{seed}", dataclasses.replace(base, registration=rcfg,
                                                                           report_images=False, reduction_figures=False))
         out["registration"][name] = ev.pose_errors(r.registration.T_final, Tt, "front", c)
