@@ -11,12 +11,12 @@ from pipeline.anim.muscles import MUSCLE_INDEX, MUSCLE_NAMES, mirror_muscle
 from pipeline.anim.simulate import run_to_equilibrium
 from tests.test_anim_fixtures import small_face
 
-MAX_STEPS = 150
+MAX_STEPS = 240
 
 
 @pytest.fixture(scope="module")
 def face() -> Face:
-    v, f, lm, _ = small_face(False, 2000)
+    v, f, lm, _ = small_face(False, 1500)
     return build_face(v, f, lm)
 
 
@@ -24,6 +24,7 @@ def _local_moves(face: Face, aus: dict[int, float]) -> tuple[dict[str, np.ndarra
     act, jaw = controls_from_aus(aus)
     res = run_to_equilibrium(face, act, jaw, max_steps=MAX_STEPS)
     assert np.all(np.isfinite(res.x))
+    assert res.at_equilibrium, f"no equilibrium in {MAX_STEPS} frames"
     d = face.landmark_positions(res.x) - face.landmark_positions(face.skin.rest)
     R = face.frame.R()
     return {n: d[i] @ R for i, n in enumerate(face.landmark_names)}, res.max_displacement_mm, res.inverted
@@ -106,7 +107,7 @@ def test_happiness_and_sadness_move_the_mouth_corners_their_way(face: Face) -> N
 
 @pytest.mark.slow
 def test_mirrored_activations_give_mirrored_motion() -> None:
-    v, f, lm, mirror = small_face(True, 2000)
+    v, f, lm, mirror = small_face(True, 1500)
     face = build_face(v, f, lm)
     rng = np.random.default_rng(7)
     act = rng.uniform(0, 0.8, len(MUSCLE_NAMES))

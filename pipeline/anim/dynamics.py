@@ -34,6 +34,8 @@ from pipeline.anim.skull import JAW_MAX_DEG
 F64 = NDArray[np.float64]
 
 N_MUSCLES = len(MUSCLES)
+JAW_SPEED_DEG_S = 120.0      # fastest jaw rotation (full AU27 opening in 0.1 s)
+CONTACT_MN_PER_MM = 200.0    # skull contact penalty per node (the projection afterwards is the guarantee)
 DEGENERATE_FRACTION = 0.05   # tetrahedra below this fraction of the median rest volume are slivers
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in the preconditioner (measured best of 0.2–4)
 
@@ -42,7 +44,7 @@ VOLUME_LUMP = 4.0            # lumped volume stiffness scale in the precondition
 class StepInfo:
     kinetic_energy_uJ: float    # ½ Σ m v² in kg·mm²/s² = µJ
     max_speed_mm_s: float
-    residual_mN: float          # max static force imbalance on a free node after the step
+    residual_mN: float          # max force imbalance on a free node (implicit: of the step's equation)
     iterations: int
 
 
@@ -73,12 +75,22 @@ class Springs:
         self.rest = s.rest
         self.V0 = V0[keep]
         # each prism is split twice (mirror symmetry), so each tetrahedron carries half the term
-        self.kv = 0.5 * face.volume_kpa[t[:, 0] // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
+        self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
+        # tetrahedra that must never invert: tissue (not cut by the lip line) with no prescribed node
+        self.tissue = (face.tet_scale[keep] == 1.0) & ~face.kinematic[t].any(1)
         nt = len(t)
         cols = t.T.ravel()
         self.Gt = sp.csr_matrix((np.ones(4 * nt), (cols, np.arange(4 * nt))), shape=(self.n, 4 * nt))
 
-    def energy_grad(self, x: F64, tether: tuple[F64, F64]) -> tuple[float, F64, F64]:
+    def inverted_mask(self, x: F64) -> NDArray[np.bool_]:
+        """Tissue tetrahedra (of the volume term) inverted at ``x``."""
+        t = self.tets
+        p0 = x[t[:, 0]]
+        v = np.einsum("ij,ij->i", np.cross(x[t[:, 1]] - p0, x[t[:, 2]] - p0), x[t[:, 3]] - p0)
+        return (v / self.V0 <= 0.0) & self.tissue
+
+    def energy_grad(self, x: F64, tether: tuple[F64, F64],
+                    exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
         """Elastic energy (µJ), gradient (n, 3) mN, and spring tensions (S,) mN at positions x."""
         dx = self.G @ x
         L = np.sqrt(np.einsum("ij,ij->i", dx, dx))
@@ -98,6 +110,8 @@ class Springs:
         e1, e2, e3 = x[t[:, 1]] - p0, x[t[:, 2]] - p0, x[t[:, 3]] - p0
         c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
         ratio = np.einsum("ij,ij->i", c12, e3) / (6.0 * self.V0)
+        if exempt is not None and np.any((ratio <= 0.0) & self.tissue & ~exempt):
+            return np.inf, g, tension                  # a newly inverted element: the line search backs off
         lr = ratio - 1.0
         dEdV = (self.kv * lr / self.V0)[:, None] / 6.0
         gv = np.concatenate([-(c23 + c31 + c12) * dEdV, c23 * dEdV, c31 * dEdV, c12 * dEdV])
@@ -136,6 +150,7 @@ class _Solver:
         self.v = np.zeros_like(self.x)
         self.act = np.zeros(N_MUSCLES)
         self.jaw_deg = 0.0
+        self.jaw_now = 0.0
         self.free = ~face.kinematic
         self.time = 0.0
 
@@ -146,22 +161,33 @@ class _Solver:
         self.jaw_deg = float(np.clip(np.nan_to_num(jaw), 0.0, 1.0)) * JAW_MAX_DEG
 
     def _targets(self) -> tuple[F64, tuple[F64, F64]]:
-        self.face.skull.jaw_deg = self.jaw_deg
-        return self.face.kinematic_targets(self.jaw_deg), self.face.attach_targets(self.jaw_deg)
+        # the jaw turns at a finite speed towards its commanded opening (a jaw drop takes ~0.1 s)
+        step = JAW_SPEED_DEG_S * self.dt
+        self.jaw_now += float(np.clip(self.jaw_deg - self.jaw_now, -step, step))
+        self.face.skull.jaw_deg = self.jaw_now
+        kin = self.face.kinematic_targets(self.jaw_now)
+        if self.jaw_now != 0.0:          # a partly carried border must not end up inside the jaw
+            kin[~self.free] = self.face.skull.project_out(kin[~self.free])[0]
+        return kin, self.face.attach_targets(self.jaw_now)
 
-    def _finish(self, x_new: F64, iterations: int, tether: tuple[F64, F64]) -> StepInfo:
-        x_new, moved = self.face.skull.project_out(x_new)
+    def _finish(self, x_new: F64, iterations: int, tether: tuple[F64, F64],
+                residual: float | None = None) -> StepInfo:
+        kin = x_new[~self.free].copy()
+        x_new, moved = self.face.skull.pull_back(self.x, x_new)
+        x_new[~self.free] = kin                 # kinematic nodes follow the bone by definition
+        moved &= self.free
         v = (x_new - self.x) / self.dt
         v[moved] = 0.0
         v[~self.free] = 0.0
         self.x, self.v = x_new, v
         self.time += self.dt
-        _, g, _ = self.springs.energy_grad(x_new, tether)
-        f_mus = self.face.muscles.forces(x_new, self.act, self.face.n)
-        res = np.linalg.norm((g - f_mus)[self.free & ~moved], axis=1)
+        if residual is None:
+            _, g, _ = self.springs.energy_grad(x_new, tether)
+            f_mus = self.face.muscles.forces(x_new, self.act, self.face.n)
+            r = np.linalg.norm((g - f_mus)[self.free & ~moved], axis=1)
+            residual = float(r.max()) if len(r) else 0.0
         speed = np.linalg.norm(v, axis=1)
-        return StepInfo(float(0.5 * (self.m * speed**2).sum()), float(speed.max()),
-                        float(res.max()) if len(res) else 0.0, iterations)
+        return StepInfo(float(0.5 * (self.m * speed**2).sum()), float(speed.max()), residual, iterations)
 
     def kinetic_energy(self) -> float:
         return float(0.5 * (self.m * (self.v**2).sum(1)).sum())
@@ -193,12 +219,17 @@ class ImplicitEuler(_Solver):
         fi = np.nonzero(self.free)[0]
         self.fi = fi
         self.lu = sla.splu(A[fi][:, fi].tocsc(), permc_spec="MMD_AT_PLUS_A")
+        self._exempt: NDArray[np.bool_] | None = None
         self.max_iterations = max_iterations
         self.tolerance = tolerance_mN
         self.history = history
 
     def _energy(self, z: F64, y: F64, tether: tuple[F64, F64], f_mus: F64) -> tuple[float, F64]:
-        e, g, _ = self.springs.energy_grad(z, tether)
+        e, g, _ = self.springs.energy_grad(z, tether, self._exempt)
+        h0 = 2 * self.face.skin.nv                    # contact penalty on the hypodermis, next to bone
+        ec, gc = self.face.skull.contact(z[h0:], CONTACT_MN_PER_MM)
+        e += ec
+        g[h0:] += gc
         dz = z - y
         e += 0.5 * float((self.minert * np.einsum("ij,ij->i", dz, dz)).sum()) - float((f_mus * z).sum())
         g = g + self.minert[:, None] * dz - f_mus
@@ -214,10 +245,16 @@ class ImplicitEuler(_Solver):
         kin, tether = self._targets()
         f_mus = self.face.muscles.forces(self.x, self.act, self.face.n)
         y = self.x + h * self.v / (1.0 + h * self.c)[:, None]
-        z = y.copy()
+        z = self.x.copy()
         z[~self.free] = kin[~self.free]
-        y[~self.free] = kin[~self.free]
-        e, g = self._energy(z, y, tether, f_mus)
+        # elements already inverted when the step starts (only a prescribed jaw move can do that) may
+        # recover; no iteration may invert another one
+        self._exempt = self.springs.inverted_mask(z)
+        z_pred = y.copy()
+        z_pred[~self.free] = kin[~self.free]
+        e, g = self._energy(z_pred, y, tether, f_mus)
+        if np.isfinite(e):
+            z = z_pred
         if not np.isfinite(e):                 # the inertial guess inverts an element: start from x
             z = self.x.copy()
             z[~self.free] = kin[~self.free]
@@ -267,7 +304,8 @@ class ImplicitEuler(_Solver):
                     S.pop(0)
                     Y.pop(0)
             z, e, g = z_new, e_new, g_new
-        return self._finish(z, it, tether)
+        # residual: largest force imbalance of the step's own equation (inertia included), mN
+        return self._finish(z, it, tether, float(np.linalg.norm(g, axis=1).max()))
 
 
 def stable_symplectic_dt(face: Face, safety: float = 0.9) -> float:

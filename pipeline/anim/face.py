@@ -40,7 +40,7 @@ class FaceConfig:
     attach_kpa_per_mm: float = 0.08     # tangential tether over bone, per hypodermal area (areolar tissue)
     slide_kpa_per_mm: float = 0.01      # tangential tether elsewhere (deep fat, buccal pad)
     support_kpa_per_mm: float = 1.0     # normal support of the hypodermis by deep structures
-    mobile_support_kpa_per_mm: float = 0.2   # normal support under the lips and lids
+    mobile_support_kpa_per_mm: float = 0.2   # normal support under the lids (the lips rest on the teeth)
     attach_gap_mm: float = 6.0          # hypodermal nodes within this of bone are tethered
     volume_factor: float = 3.0          # κ / E per slab: bulk-like term of a nearly incompressible tissue
     slit_factor: float = 1e-4           # stiffness left on springs across the lip line (mouth can open)
@@ -70,12 +70,34 @@ class Face:
     skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
 
     def inverted(self, x: F64) -> int:
-        """Inverted tissue elements at ``x`` (tetrahedra cut by the lip line are not tissue)."""
+        """Inverted tissue elements at ``x``: prismatic elements (one per triangle and slab) whose
+        volume (mean of both tetrahedral splits) is not positive, among those positive at rest, not
+        slivers (rest volume under 5 % of the median) and not touching a prescribed border node.
+        Elements cut by the lip line are not tissue and are not counted."""
         from pipeline.anim.skin import tet_volumes
 
-        v0 = tet_volumes(self.skin.rest, self.skin.tets)
-        ok = (v0 > 0.05 * np.median(np.abs(v0))) & (self.tet_scale == 1.0)
-        return int((tet_volumes(x, self.skin.tets[ok]) <= 0).sum())
+        m = len(self.skin.surface_faces)
+        v0 = tet_volumes(self.skin.rest, self.skin.tets).reshape(2, 6, m).sum(1)
+        v = tet_volumes(x, self.skin.tets).reshape(2, 6, m).sum(1)
+        cut = (self.tet_scale != 1.0).reshape(2, 6, m).any(1)
+        ok = (v0 > 0.05 * np.median(np.abs(v0))) & ~cut & ~self.prescribed_elements()
+        return int((v[ok] <= 0).sum())
+
+    def prescribed_elements(self) -> BOOL:
+        """(2, M) prismatic elements touching a kinematic node (the border the bone moves); their shape
+        is set by the boundary condition, so they are reported apart from the free tissue."""
+        m = len(self.skin.surface_faces)
+        return self.kinematic[self.skin.tets].any(1).reshape(2, 6, m).any(1)
+
+    def inverted_prescribed(self, x: F64) -> int:
+        """Inverted elements among :meth:`prescribed_elements` (reported, not controlled)."""
+        from pipeline.anim.skin import tet_volumes
+
+        m = len(self.skin.surface_faces)
+        v0 = tet_volumes(self.skin.rest, self.skin.tets).reshape(2, 6, m).sum(1)
+        v = tet_volumes(x, self.skin.tets).reshape(2, 6, m).sum(1)
+        sel = self.prescribed_elements() & (v0 > 0.05 * np.median(np.abs(v0)))
+        return int((v[sel] <= 0).sum())
 
     @property
     def n(self) -> int:
@@ -132,7 +154,7 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
     n_w = smooth_normals(vertex_normals(wv, wf)[0], unique_edges(wf)[0])
     table = interpolate_depth(wv, pts, deps)
-    shrink = skull.fit_under(wv, n_w, table)
+    shrink = skull.fit_under(wv - n_w * table[:, None])
     bone = skull.bone_depth(wv, n_w, max_mm=float(table.max()) + cfg.attach_gap_mm)
     depth = np.minimum(table, np.where(np.isfinite(bone), bone - 0.5, np.inf))
 
@@ -140,6 +162,7 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
         return depth
 
     skin = build_skin(wv, wf, depth_fn, cfg.skin)
+    shrink = shrink * skull.fit_under(skin.rest)        # no rest node inside the bone
     skin.weld = weld
     nv = skin.nv
     local = frame.to_local(wv)
@@ -177,7 +200,8 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     # Kinematic nodes follow the bone (the jaw where it carries them): the mesh border and tight
     # folds such as the nostril cavities, thin slivers that would only jitter. The lip line is a fold
     # too, but the lips must move.
-    fixed_v = skin.boundary | (skin.fold & ~in_mouth)
+    on_line = in_w & (np.abs(local[:, 1] - line_y) < 4.0 * frame.scale)
+    fixed_v = skin.boundary | (skin.fold & ~on_line)
     kinematic = np.tile(fixed_v, 3)
 
     # Every free hypodermal node is tethered: held to bone where bone is near (and the lower lip to
@@ -187,7 +211,7 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     tv = np.nonzero(~fixed_v)[0]
     area = skin.vertex_area[tv]
     attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
-    attach_kn = np.where(mobile[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
+    attach_kn = np.where(in_lids[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
     attach_kn = np.maximum(attach_kn, attach_k)
     attach_node = tv + 2 * nv
 

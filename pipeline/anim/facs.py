@@ -73,6 +73,15 @@ def controls_from_aus(aus: Mapping[int, float]) -> tuple[F64, float]:
     return np.minimum(act, 1.0), jaw
 
 
+def _num(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise AnimationError(f"{where}: must be a number, got {value!r}")
+    try:
+        return float(value)
+    except ValueError as exc:
+        raise AnimationError(f"{where}: must be a number, got {value!r}") from exc
+
+
 def parse_controls(spec: Mapping[str, object], where: str) -> tuple[F64, float]:
     """Controls from a JSON object with optional "aus" {"12": 0.8} and "muscles" {name: 0.5}, "jaw"."""
     if not isinstance(spec, Mapping):
@@ -84,7 +93,7 @@ def parse_controls(spec: Mapping[str, object], where: str) -> tuple[F64, float]:
     if not isinstance(aus_raw, Mapping):
         raise AnimationError(f"{where}.aus: must map AU numbers to 0..1")
     try:
-        aus = {int(str(k).upper().removeprefix("AU")): float(v) for k, v in aus_raw.items()}  # type: ignore[arg-type]
+        aus = {int(str(k).upper().removeprefix("AU")): _num(v, f"{where}.aus.{k}") for k, v in aus_raw.items()}
     except (TypeError, ValueError) as exc:
         raise AnimationError(f"{where}.aus: AU keys must be numbers like \"12\" or \"AU12\" ({exc})") from exc
     try:
@@ -97,12 +106,12 @@ def parse_controls(spec: Mapping[str, object], where: str) -> tuple[F64, float]:
     for name, val in mus.items():
         if name not in MUSCLE_INDEX:
             raise AnimationError(f"{where}.muscles: unknown muscle {name!r}; names: {', '.join(MUSCLE_NAMES)}")
-        v = float(val)  # type: ignore[arg-type]
+        v = _num(val, f"{where}.muscles.{name}")
         if not 0.0 <= v <= 1.0:
             raise AnimationError(f"{where}.muscles.{name}: {v} is outside 0..1")
         act[MUSCLE_INDEX[name]] = v
     if "jaw" in spec:
-        j = float(spec["jaw"])  # type: ignore[arg-type]
+        j = _num(spec["jaw"], f"{where}.jaw")
         if not 0.0 <= j <= 1.0:
             raise AnimationError(f"{where}.jaw: {j} is outside 0..1")
         jaw = j
@@ -119,7 +128,7 @@ def parse_timeline(doc: object) -> list[tuple[float, F64, float]]:
         where = f"timeline.keyframes[{i}]"
         if not isinstance(kf, Mapping) or "time_s" not in kf:
             raise AnimationError(f"{where}: needs \"time_s\" (seconds)")
-        t = float(kf["time_s"])
+        t = _num(kf["time_s"], f"{where}.time_s")
         if not np.isfinite(t) or t < 0 or t <= last:
             raise AnimationError(f"{where}.time_s: {t} must be ≥ 0 and increase along the list")
         last = t

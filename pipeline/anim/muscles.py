@@ -40,14 +40,14 @@ def _pair(base: str, kind: str, aus: tuple[int, ...], f: float) -> list[MuscleSp
 
 
 MUSCLES: tuple[MuscleSpec, ...] = (
-    MuscleSpec("orbicularis_oris", "sphincter", (23, 24), 7500.0),
-    MuscleSpec("orbicularis_oculi_right", "sphincter", (6, 7), 4500.0),
-    MuscleSpec("orbicularis_oculi_left", "sphincter", (6, 7), 4500.0),
+    MuscleSpec("orbicularis_oris", "sphincter", (23, 24), 1500.0),
+    MuscleSpec("orbicularis_oculi_right", "sphincter", (6, 7), 1500.0),
+    MuscleSpec("orbicularis_oculi_left", "sphincter", (6, 7), 1500.0),
     *_pair("frontalis_inner", "sheet", (1,), 3500.0),
     *_pair("frontalis_outer", "sheet", (2,), 3500.0),
     *_pair("corrugator_supercilii", "linear", (4,), 3500.0),
     *_pair("levator_labii_superioris_alaeque_nasi", "linear", (9,), 3500.0),
-    *_pair("levator_labii_superioris", "linear", (10,), 3500.0),
+    *_pair("levator_labii_superioris", "linear", (10,), 4000.0),
     *_pair("zygomaticus_major", "linear", (12,), 6000.0),
     *_pair("zygomaticus_minor", "linear", (11,), 3500.0),
     *_pair("risorius", "linear", (20,), 4500.0),
@@ -100,12 +100,14 @@ def muscle_geometry(lm: dict[str, F64], f: FaceFrame) -> dict[str, Geometry]:
         g[f"corrugator_supercilii_{side}"] = Geometry(
             "linear", f.offset(lm["nasion"], dx=4.0 * sx, dy=-3.0, dz=-5.0), f.offset(lerp(bi, bo, 0.3), dy=10.0),
             30.0)
+        # the levators run nearly vertically from the infraorbital margin / frontal process of the
+        # maxilla to the upper lip: origins ~32 mm above their insertions, a little deeper
+        i_llsan = f.offset(lerp(L("alar"), lm["upper_lip_mid"], 0.75), dy=-1.0)
         g[f"levator_labii_superioris_alaeque_nasi_{side}"] = Geometry(
-            "linear", f.offset(lerp(lm["nasion"], L("eye_inner"), 0.6), dy=-4.0, dz=-30.0),
-            f.offset(L("alar"), dy=-9.0, dx=2.0 * sx), 22.0)
+            "linear", f.offset(i_llsan, dx=-2.0 * sx, dy=32.0, dz=-4.0), i_llsan, 26.0)
+        i_lls = f.offset(lerp(lm["upper_lip_mid"], L("mouth_corner"), 0.3), dy=1.0)
         g[f"levator_labii_superioris_{side}"] = Geometry(
-            "linear", f.offset(L("pupil"), dy=-16.0, dz=-30.0),
-            f.offset(lerp(lm["upper_lip_mid"], L("mouth_corner"), 0.5), dy=2.0), 20.0)
+            "linear", f.offset(i_lls, dx=4.0 * sx, dy=32.0, dz=-4.0), i_lls, 28.0)
         g[f"zygomaticus_minor_{side}"] = Geometry(
             "linear", f.offset(L("cheekbone"), dx=-6.0 * sx, dy=-2.0, dz=-30.0),
             f.offset(lerp(L("mouth_corner"), lm["upper_lip_mid"], 0.25), dy=2.0), 18.0)

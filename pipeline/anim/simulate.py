@@ -25,16 +25,23 @@ class RunResult:
     steps: int
     at_equilibrium: bool
     info: StepInfo
-    inverted: int
+    inverted: int                # free tissue elements inverted (must be 0)
+    inverted_border: int         # elements touching the prescribed border, inverted (reported)
     max_displacement_mm: float
     trajectory: list[F64]        # epidermis positions (nv, 3) per recorded frame
 
 
+STATIC_ITERATIONS = 8     # quasi-Newton iterations per frame when only the equilibrium matters
+
+
 def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: int = 240,
-                       speed_mm_s: float = 2.0, hold: int = 3, record_every: int = 0,
+                       speed_mm_s: float = 5.0, hold: int = 3, record_every: int = 0,
                        solver: ImplicitEuler | None = None) -> RunResult:
-    """Hold the controls from rest (or from ``solver``'s state) until equilibrium or ``max_steps``."""
-    sim = solver or ImplicitEuler(face, FRAME_S)
+    """Hold the controls from rest (or from ``solver``'s state) until equilibrium or ``max_steps``.
+
+    Without ``solver`` the frame solver runs STATIC_ITERATIONS iterations per 1/60 s step (expression
+    targets); real-time playback (timelines) uses the default of :class:`ImplicitEuler`."""
+    sim = solver or ImplicitEuler(face, FRAME_S, max_iterations=STATIC_ITERATIONS)
     sim.set_controls(activations, jaw)
     calm = 0
     traj: list[F64] = []
@@ -48,7 +55,8 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
         if calm >= hold:
             break
     disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())
-    return RunResult(sim.x.copy(), steps, calm >= hold, info, face.inverted(sim.x), disp, traj)
+    return RunResult(sim.x.copy(), steps, calm >= hold, info, face.inverted(sim.x),
+                     face.inverted_prescribed(sim.x), disp, traj)
 
 
 def run_timeline(face: Face, keys: list[tuple[float, F64, float]], *, tail_s: float = 1.0,

@@ -251,12 +251,3 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     return Skin(nv, f, weld, rest, n, depth, springs, np.concatenate(K), rest_len, np.concatenate(k0),
                 mass, damping, tets, rest_sign, varea, boundary, fold, params.nonlinearity_a)
 
-
-def inverted_elements(skin: Skin, x: F64, sliver_fraction: float = 0.05) -> int:
-    """Number of tetrahedra whose orientation at ``x`` differs from rest (element inversion).
-
-    Slivers (rest volume below ``sliver_fraction`` of the median) and the few prisms already folded
-    at rest (tight surface folds, see build_skin) are not counted."""
-    v0 = tet_volumes(skin.rest, skin.tets)
-    ok = v0 > sliver_fraction * np.median(np.abs(v0))
-    return int((tet_volumes(x, skin.tets[ok]) <= 0).sum())

@@ -135,6 +135,57 @@ class Skull:
             out = np.minimum(out, (((qq - c) / a) ** 2).sum(1))
         return out
 
+    def pull_back(self, p_old: F64, p_new: F64) -> tuple[F64, NDArray[np.bool_]]:
+        """Points of ``p_new`` inside the skull moved back along their path from ``p_old`` to the last
+        point outside (bisection); points whose old position is inside too are projected radially.
+        Never moves a point farther than it travelled in the step. Returns (points, moved mask)."""
+        p = np.array(p_new, dtype=np.float64)
+        inside = self.inside_value(p) < 1.0
+        if not inside.any():
+            return p, inside
+        a = np.asarray(p_old, dtype=np.float64)[inside]
+        b = p[inside]
+        ok = self.inside_value(a) >= 1.0
+        lo = np.zeros(len(a))
+        hi = np.ones(len(a))
+        for _ in range(10):
+            mid = 0.5 * (lo + hi)
+            out = self.inside_value(a + mid[:, None] * (b - a)) >= 1.0
+            lo = np.where(out, mid, lo)
+            hi = np.where(out, hi, mid)
+        moved_pts = a + lo[:, None] * (b - a)
+        if (~ok).any():
+            moved_pts[~ok] = self.project_out(b[~ok])[0]
+        p[inside] = moved_pts
+        return p, inside
+
+    def contact(self, p: F64, k_mN_mm: float, band: float = 0.05) -> tuple[float, F64]:
+        """Penalty energy (µJ) and gradient (N, 3) mN keeping points outside the bones.
+
+        For each ellipsoid with normalised radius r = |(q − c)/a| < 1 + band, the energy is
+        ½ k ((1 + band − r) ℓ)², ℓ the ellipsoid's mean semi-axis in model mm, so the solver itself
+        keeps skin off the bone; :meth:`project_out` stays as the hard guarantee."""
+        q, qj = self._local(p)
+        Rj = self._jaw_rot(self.jaw_deg)
+        e = 0.0
+        g = np.zeros_like(np.asarray(p, dtype=np.float64))
+        for c, a, jaw in zip(self.centres, self.axes, self.jaw_part, strict=True):
+            qq = qj if jaw else q
+            rel = (qq - c) / a
+            r = np.sqrt((rel * rel).sum(1))
+            hit = r < 1.0 + band
+            if not hit.any():
+                continue
+            ell = float(np.cbrt(np.prod(a * self.s)))
+            pen = (1.0 + band - r[hit]) * ell
+            e += 0.5 * k_mN_mm * float((pen * pen).sum())
+            # dE/dq = −k pen ℓ · rel / (r a)
+            gq = -(k_mN_mm * pen * ell / np.maximum(r[hit], 1e-9))[:, None] * rel[hit] / a
+            if jaw:
+                gq = gq @ Rj.T
+            g[hit] += (gq / self.s) @ self.R.T
+        return e, g
+
     def project_out(self, p: F64, margin: float = 1e-3) -> tuple[F64, NDArray[np.bool_]]:
         """Push points inside any ellipsoid radially onto its surface. Returns (points, moved mask)."""
         p = np.array(p, dtype=np.float64)
@@ -169,10 +220,11 @@ class Skull:
             out[hit] = t
         return out
 
-    def fit_under(self, v: F64, n: F64, depth: F64) -> F64:
-        """Shrink each bone about its own centre so it lies under ``v − n·depth`` (the tissue depth
-        below every surface vertex). Returns the per-bone factors (1 = untouched)."""
-        q, qj = self._local(v - n * depth[:, None])
+    def fit_under(self, points: F64) -> F64:
+        """Shrink each bone about its own centre so every point (N, 3) model mm lies outside it (used
+        with the tissue-depth points below the skin, then with all rest nodes). Returns the per-bone
+        factors (1 = untouched)."""
+        q, qj = self._local(points)
         factors = np.ones(len(self.axes))
         for k, (c, a, jaw) in enumerate(zip(self.centres, self.axes, self.jaw_part, strict=True)):
             val = float(((((qj if jaw else q) - c) / a) ** 2).sum(1).min())

@@ -39,23 +39,42 @@ def subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return nv, nf
 
 
-def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray]) -> dict[str, object]:
+def implicit(face: object, iterations: int, max_steps: int) -> dict[str, object]:
+    act, jaw = controls_from_aus(BASIC_EXPRESSIONS["happiness"])
+    t0 = time.perf_counter()
+    sim = ImplicitEuler(face, FRAME_S, max_iterations=iterations)  # type: ignore[arg-type]
+    factor_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = run_to_equilibrium(face, act, jaw, max_steps=max_steps, solver=sim)  # type: ignore[arg-type]
+    wall = time.perf_counter() - t0
+    ms_step = 1000.0 * wall / res.steps
+    return {"iterations_per_step": iterations, "dt_s": FRAME_S, "factorise_s": round(factor_s, 3),
+            "ms_per_step": round(ms_step, 2), "fps": round(1000.0 / ms_step, 1),
+            "steps_to_equilibrium": res.steps, "at_equilibrium": res.at_equilibrium,
+            "seconds_to_equilibrium_simulated": round(res.steps * FRAME_S, 3),
+            "final_max_speed_mm_s": round(res.info.max_speed_mm_s, 3),
+            "final_kinetic_energy_uJ": res.info.kinetic_energy_uJ,
+            "inverted_elements": res.inverted, "max_displacement_mm": round(res.max_displacement_mm, 2)}
+
+
+def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: tuple[int, ...],
+          max_steps: int, reference: bool) -> dict[str, object]:
     t0 = time.perf_counter()
     face = build_face(v, f, lm)
     build_s = time.perf_counter() - t0
     act, jaw = controls_from_aus(BASIC_EXPRESSIONS["happiness"])
-    t0 = time.perf_counter()
-    sim = ImplicitEuler(face, FRAME_S)
-    factor_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = run_to_equilibrium(face, act, jaw, max_steps=240, solver=sim)
-    wall = time.perf_counter() - t0
-    ms_step = 1000.0 * wall / res.steps
+    out: dict[str, object] = {
+        "tissue_elements": int(len(face.skin.surface_faces)), "nodes": face.n,
+        "springs": int(len(face.skin.springs)), "tetrahedra": int(len(face.skin.tets)),
+        "build_s": round(build_s, 3),
+        "implicit": [implicit(face, it, max_steps) for it in iterations]}
+    if not reference:
+        return out
     # reference solver: the paper's semi-implicit Euler needs sub-steps below its stability limit
     dt_ref = stable_symplectic_dt(face)
     ref = SymplecticEuler(face, dt_ref)
     ref.set_controls(act, jaw)
-    n_ref = 200
+    n_ref = 100
     t0 = time.perf_counter()
     for _ in range(n_ref):
         ref.step()
@@ -70,26 +89,18 @@ def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray]) -> dict[str, 
         if not np.all(np.isfinite(big.x)) or np.abs(big.x - face.skin.rest).max() > 1e3:
             blew = k
             break
-    return {
-        "tissue_elements": int(len(face.skin.surface_faces)), "nodes": face.n, "springs": int(len(face.skin.springs)),
-        "tetrahedra": int(len(face.skin.tets)), "build_s": round(build_s, 3), "factorise_s": round(factor_s, 3),
-        "implicit": {"dt_s": FRAME_S, "ms_per_step": round(ms_step, 2), "fps": round(1000.0 / ms_step, 1),
-                     "steps_to_equilibrium": res.steps, "at_equilibrium": res.at_equilibrium,
-                     "final_max_speed_mm_s": round(res.info.max_speed_mm_s, 3),
-                     "final_kinetic_energy_uJ": res.info.kinetic_energy_uJ,
-                     "inverted_elements": res.inverted, "max_displacement_mm": round(res.max_displacement_mm, 2)},
-        "symplectic_reference": {"stable_dt_s": dt_ref, "steps_per_frame": steps_per_frame,
-                                 "ms_per_step": round(ms_ref, 3),
-                                 "fps": round(1000.0 / (ms_ref * steps_per_frame), 2),
-                                 "diverges_at_frame_step_after_steps": blew},
-    }
+    out["symplectic_reference"] = {"stable_dt_s": dt_ref, "steps_per_frame": steps_per_frame,
+                                   "ms_per_step": round(ms_ref, 3),
+                                   "fps": round(1000.0 / (ms_ref * steps_per_frame), 3),
+                                   "diverges_at_frame_step_after_steps": blew}
+    return out
 
 
 def main() -> None:
     v, f, lm, _ = small_face(False, 7200)
-    out = {"threads": 1, "paper_size": bench(v, f, lm)}
+    out: dict[str, object] = {"threads": 1, "paper_size": bench(v, f, lm, (1, 3), 240, True)}
     v4, f4 = subdivide(v, f)
-    out["four_times"] = bench(v4, f4, lm)
+    out["four_times"] = bench(v4, f4, lm, (1,), 60, False)
     print(json.dumps(out, indent=2))
 
 
