@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import sparse
 
 from pipeline.geometry import Intrinsics, apply, invert, pixel_rays, project_points
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.rangemesh import RangeMesh
 from pipeline.recon.register import rgb_to_range_px, sample_grid
-from pipeline.render import Renderer
+from pipeline.render import GpuMesh, Renderer
 
 F64 = NDArray[np.float64]
 
@@ -86,15 +87,14 @@ def _nearest_on_ray(origin: F64, d: F64, pts: F64) -> tuple[int, float]:
 class ViewCaster:
     """Rays of one view's RGB pixels into a model-frame mesh, through a render of the mesh from that view."""
 
-    def __init__(self, renderer: Renderer, vertices: F64, faces: NDArray[np.int64], T_model_from_scanner: F64,
-                 K: Intrinsics, config: LiftConfig) -> None:
-        self.v, self.f, self.cfg = vertices, faces, config
+    def __init__(self, renderer: Renderer, mesh: GpuMesh, vertices: F64, faces: NDArray[np.int64],
+                 vertex_faces: sparse.csr_array, T_model_from_scanner: F64, K: Intrinsics, config: LiftConfig) -> None:
+        self.v, self.f, self.vf, self.cfg = vertices, faces, vertex_faces, config
         self.T = T_model_from_scanner
         self.K_rgb = K.rgb()
         # the renderer is a pure pinhole: render without distortion, rays below carry it exactly
         self.K_pin = Intrinsics(self.K_rgb.fx, self.K_rgb.fy, self.K_rgb.cx, self.K_rgb.cy)
-        r = renderer.render(vertices, faces, self.K_pin, T_cam_from_mesh=invert(T_model_from_scanner),
-                            outputs=("tri_id",))
+        r = renderer.draw(mesh, self.K_pin, T_cam_from_mesh=invert(T_model_from_scanner), outputs=("tri_id",))
         assert r.tri_id is not None
         self.tri_id = r.tri_id
 
@@ -116,9 +116,7 @@ class ViewCaster:
         if not len(seen):
             return out, "lost", np.inf
         # triangles smaller than a pixel cover no pixel centre: add every triangle touching a seen one
-        touch = np.zeros(len(self.v), dtype=bool)
-        touch[self.f[seen]] = True
-        tris = np.nonzero(touch[self.f].any(axis=1))[0]
+        tris = np.unique(self.vf[np.unique(self.f[seen])].indices)
         t, k = intersect_rays(o, d, self.v[self.f[tris]])
         hit = k >= 0
         out[hit] = o + t[hit, None] * d[hit]
@@ -187,10 +185,16 @@ def lift_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[s
     """
     cfg = config or LiftConfig()
     size = 2 * meshes[next(iter(meshes))].points.shape[1]
+    # vertex → incident faces (CSR rows)
+    m = len(faces)
+    vertex_faces = sparse.csr_array((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))),
+                                    shape=(len(vertices), m))
     ren = Renderer(size, size)
     try:
+        gpu = ren.upload_mesh(vertices, faces)
         per_view = {v: view_candidates(v, meshes[v], landmarks_rgb.get(v, {}),
-                                       ViewCaster(ren, vertices, faces, T_model_from_scanner[v], K, cfg), cfg)
+                                       ViewCaster(ren, gpu, vertices, faces, vertex_faces, T_model_from_scanner[v],
+                                                  K, cfg), cfg)
                     for v in meshes if landmarks_rgb.get(v)}
     finally:
         ren.release()
