@@ -172,3 +172,31 @@ def test_glb_is_valid_binary_gltf() -> None:
     doc = json.loads(data[20:20 + n])
     assert kind == 0x4E4F534A and doc["nodes"][0]["scale"] == [0.001] * 3
     assert doc["images"][0]["mimeType"] == "image/png" and doc["accessors"][0]["count"] == 3
+
+
+def test_landmark_over_a_hole_is_ray_cast_onto_the_surface() -> None:
+    import trimesh
+
+    from pipeline.geometry import pixel_rays
+    from pipeline.recon.lift import lift_landmarks
+
+    z = sphere_depth()
+    z[96:104, 116:124] = np.nan  # a dark patch (a pupil): no range samples
+    mesh = range_to_mesh(z, K, RangeMeshConfig())
+    sph = trimesh.creation.icosphere(subdivisions=6, radius=90.0)
+    verts = np.asarray(sph.vertices) + np.array([0.0, 0.0, 1000.0])  # the model frame is the scanner frame here
+    faces = np.asarray(sph.faces, dtype=np.int64)
+    clicks = {"front": {"over_hole": (2 * 120 + 0.5, 2 * 100 + 0.5), "on_range": (2 * 80 + 0.5, 2 * 90 + 0.5),
+                        "off_the_head": (5.0, 5.0)}}
+    pts, rep = lift_landmarks({"front": mesh}, clicks, {"front": np.eye(4)}, K, verts, faces, verts, faces)
+    how = rep["landmarks"]
+    assert how["over_hole"]["views"]["front"]["method"] == "ray"  # type: ignore[index]
+    assert how["on_range"]["views"]["front"]["method"] == "range"  # type: ignore[index]
+    assert rep["not_lifted"] == ["off_the_head"] and "off_the_head" not in pts
+    # the analytic hit of the click's ray with the sphere
+    d = pixel_rays(np.array([clicks["front"]["over_hole"]]), K.rgb())[0]
+    d /= np.linalg.norm(d)
+    c = np.array([0.0, 0.0, 1000.0])
+    t = d @ c - np.sqrt((d @ c) ** 2 - (c @ c - 90.0**2))
+    assert np.linalg.norm(pts["over_hole"] - t * d) < 0.05
+    assert abs(np.linalg.norm(pts["on_range"] - c) - 90.0) < 0.05
