@@ -61,6 +61,12 @@ def test_glb_is_valid_gltf2_with_texture_targets_and_animation(result: tuple[Pat
     out = doc["accessors"][anim["samplers"][0]["output"]]
     assert out["count"] == inp["count"] * len(names)
     assert anim["channels"][0]["target"] == {"node": 0, "path": "weights"}
+    # an independent glTF reader (trimesh) loads it too
+    import trimesh
+
+    scene = trimesh.load(root / "out" / "face_animated.glb")
+    geo = next(iter(scene.geometry.values()))
+    assert len(geo.faces) == len(idx) // 3
     img = doc["images"][0]
     view = doc["bufferViews"][img["bufferView"]]
     png = binchunk[view["byteOffset"]: view["byteOffset"] + view["byteLength"]]

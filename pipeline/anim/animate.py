@@ -135,7 +135,7 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
             "aus": {f"AU{k}": v for k, v in BASIC_EXPRESSIONS[name].items()}, "steps": res.steps,
             "at_equilibrium": res.at_equilibrium, "max_displacement_mm": round(res.max_displacement_mm, 2),
             "inverted_elements": res.inverted, "inverted_border_elements": res.inverted_border,
-            "kinetic_energy_uJ": res.info.kinetic_energy_uJ,
+            "kinetic_energy_uJ": res.info.kinetic_energy_uJ, "residual_mN": round(res.info.residual_mN, 1),
             "landmark_displacement_mm": {n: [round(float(c), 2) for c in d[i]] for i, n in enumerate(names)}}
     tl = None
     if keys is not None:

@@ -34,10 +34,11 @@ from pipeline.anim.skull import JAW_MAX_DEG
 F64 = NDArray[np.float64]
 
 N_MUSCLES = len(MUSCLES)
+NEAR_FLAT = 0.05             # elements flatter than this at a step's start may pass through flat
 JAW_SPEED_DEG_S = 120.0      # fastest jaw rotation (full AU27 opening in 0.1 s)
 CONTACT_MN_PER_MM = 200.0    # skull contact penalty per node (the projection afterwards is the guarantee)
 DEGENERATE_FRACTION = 0.05   # tetrahedra below this fraction of the median rest volume are slivers
-VOLUME_LUMP = 4.0            # lumped volume stiffness scale in the preconditioner (measured best of 0.2–4)
+VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
 
 
 @dataclass
@@ -83,11 +84,11 @@ class Springs:
         self.Gt = sp.csr_matrix((np.ones(4 * nt), (cols, np.arange(4 * nt))), shape=(self.n, 4 * nt))
 
     def inverted_mask(self, x: F64) -> NDArray[np.bool_]:
-        """Tissue tetrahedra (of the volume term) inverted at ``x``."""
+        """Tissue tetrahedra (of the volume term) inverted or nearly flat at ``x``."""
         t = self.tets
         p0 = x[t[:, 0]]
         v = np.einsum("ij,ij->i", np.cross(x[t[:, 1]] - p0, x[t[:, 2]] - p0), x[t[:, 3]] - p0)
-        return (v / self.V0 <= 0.0) & self.tissue
+        return (v / self.V0 <= NEAR_FLAT) & self.tissue
 
     def energy_grad(self, x: F64, tether: tuple[F64, F64],
                     exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
@@ -226,10 +227,9 @@ class ImplicitEuler(_Solver):
 
     def _energy(self, z: F64, y: F64, tether: tuple[F64, F64], f_mus: F64) -> tuple[float, F64]:
         e, g, _ = self.springs.energy_grad(z, tether, self._exempt)
-        h0 = 2 * self.face.skin.nv                    # contact penalty on the hypodermis, next to bone
-        ec, gc = self.face.skull.contact(z[h0:], CONTACT_MN_PER_MM)
+        ec, gc = self.face.skull.contact(z, CONTACT_MN_PER_MM)
         e += ec
-        g[h0:] += gc
+        g = g + gc
         dz = z - y
         e += 0.5 * float((self.minert * np.einsum("ij,ij->i", dz, dz)).sum()) - float((f_mus * z).sum())
         g = g + self.minert[:, None] * dz - f_mus

@@ -87,7 +87,8 @@ class Face:
         """(2, M) prismatic elements touching a kinematic node (the border the bone moves); their shape
         is set by the boundary condition, so they are reported apart from the free tissue."""
         m = len(self.skin.surface_faces)
-        return self.kinematic[self.skin.tets].any(1).reshape(2, 6, m).any(1)
+        out: BOOL = np.asarray(self.kinematic[self.skin.tets].any(1).reshape(2, 6, m).any(1), dtype=bool)
+        return out
 
     def inverted_prescribed(self, x: F64) -> int:
         """Inverted elements among :meth:`prescribed_elements` (reported, not controlled)."""

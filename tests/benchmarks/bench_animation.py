@@ -54,6 +54,7 @@ def implicit(face: object, iterations: int, max_steps: int) -> dict[str, object]
             "seconds_to_equilibrium_simulated": round(res.steps * FRAME_S, 3),
             "final_max_speed_mm_s": round(res.info.max_speed_mm_s, 3),
             "final_kinetic_energy_uJ": res.info.kinetic_energy_uJ,
+            "final_residual_mN": round(res.info.residual_mN, 1),
             "inverted_elements": res.inverted, "max_displacement_mm": round(res.max_displacement_mm, 2)}
 
 
