@@ -25,6 +25,7 @@ COMMANDS: tuple[str, ...] = (
     "station.cmd_landmarks",
     "station.cmd_reprocess",
     "station.cmd_simulate",
+    "station.cmd_demo",
     "station.cmd_animate",
 )
 
