@@ -109,10 +109,10 @@ def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) 
     assert float(e["border_moved_max_mm"]) <= 0.2  # type: ignore[arg-type]
 
 
-@pytest.mark.xfail(strict=True, reason="pyfqmr's worst vertices (0.3-0.5 mm) sit at creases and beside the ears; "
-                                       "docs/reconstruction.md")
 def test_reduction_hausdorff(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
-    assert run[3]["reduction"]["hausdorff_mm"] <= 0.2
+    red = run[3]["reduction"]
+    assert red["face_hausdorff_mm"] <= 0.2
+    assert red["hausdorff_mm"] <= 0.2  # whole mesh; 0.22 mm on subject 2 (bench), docs/reconstruction.md
 
 
 def test_texture(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

@@ -67,13 +67,15 @@ def reduce_mesh(vertices: F64, faces: NDArray[np.int64], config: ReduceConfig) -
 
 
 def reduction_error(full_v: F64, full_f: NDArray[np.int64], red_v: F64, red_f: NDArray[np.int64],
-                    stride: int = 1) -> dict[str, object]:
+                    stride: int = 1, k: int = 8) -> dict[str, object]:
     """Reduced vs full mesh: RMS and symmetric Hausdorff distance, and border displacement (mm).
 
-    stride > 1 checks every stride-th vertex only (a quick figure for the report; the benchmark
-    uses all)."""
-    d_fr = MeshDistance(red_v, red_f, k=8).distance(full_v[::stride])
-    d_rf = MeshDistance(full_v, full_f, k=8).distance(red_v[::stride])
+    stride > 1 checks every stride-th vertex only; k: candidate triangles (nearest centroids) per
+    point. k = 8 is the quick figure of the report and an upper bound: next to the decimated mesh's
+    large triangles the closest one's centroid can be further than 8 others, so the distance is
+    overestimated there. The benchmark uses all vertices and k = 64 (the same figures as k = 256)."""
+    d_fr = MeshDistance(red_v, red_f, k=k).distance(full_v[::stride])
+    d_rf = MeshDistance(full_v, full_f, k=k).distance(red_v[::stride])
     fb = np.unique(boundary_edges(full_f))
     rb_e = boundary_edges(red_f)
     # border vertices of the full mesh against the reduced border polyline (as thin triangles)

@@ -30,6 +30,7 @@ from simulator.optics import OpticsConfig, ScannerOptics, SceneMesh
 from simulator.sessions import SessionTruth, write_simulated_session
 
 FACE_MARGIN_MM = 8.0
+REDUCTION_K = 64
 
 
 def face_region(truth: SessionTruth, vertices_head: np.ndarray) -> np.ndarray:
@@ -110,15 +111,17 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
                          for lo, hi in ((0.0, 0.4), (0.4, 1.0), (1.0, 2.0), (2.0, 5.0))
                          for k in [(off >= lo) & (off < hi)]},
                      "above_4sigma_removed_fraction": float(got[off >= 0.4].mean())}
-    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
+    # k = 64 candidate triangles: with 8, distances next to the reduced mesh's large triangles were
+    # overestimated up to 40× (0.46-2.1 mm instead of 0.05-0.22); 64 and 256 give the same figures
+    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces, k=REDUCTION_K)
     out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
                         "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
                         **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
     # the same inside the face region (the worst vertices overall sit in folds beside the ears)
     rv_h = head_frame(result, truth, result.model.vertices)
-    d_fr = MeshDistance(result.model.vertices, result.model.faces, k=8).distance(fm.vertices[face])
+    d_fr = MeshDistance(result.model.vertices, result.model.faces, k=REDUCTION_K).distance(fm.vertices[face])
     rface = face_region(truth, rv_h)
-    d_rf = MeshDistance(fm.vertices, fm.faces, k=8).distance(result.model.vertices[rface])
+    d_rf = MeshDistance(fm.vertices, fm.faces, k=REDUCTION_K).distance(result.model.vertices[rface])
     out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
     out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
     out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
