@@ -211,7 +211,7 @@ def lift_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[s
                      "views": {c.view: {"method": c.method, "click_sensitivity_mm_per_px": round(c.sensitivity_mm, 3)}
                                for c in cands}}
     if points:
-        snapped, moved, _ = MeshDistance(snap_vertices, snap_faces).closest(np.array(list(points.values())))
+        snapped, moved, _ = MeshDistance(snap_vertices, snap_faces, k=64).closest(np.array(list(points.values())))
         for n, q, m in zip(list(points), snapped, moved, strict=True):
             points[n] = q
             report[n]["snapped_mm"] = round(float(m), 3)
