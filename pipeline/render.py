@@ -217,10 +217,10 @@ def vertex_normals(vertices: NDArray[np.floating], faces: NDArray[np.integer]) -
     """Area-weighted unit vertex normals (N, 3) of a triangle mesh (outward for CCW faces)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
+    fn = np.repeat(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), 3, axis=0)
+    idx = f.ravel()
+    # bincount accumulates ~20× faster than np.add.at
+    n = np.stack([np.bincount(idx, weights=fn[:, k], minlength=len(v)) for k in range(3)], axis=1)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return (n / np.where(length > 0, length, 1.0)).astype(np.float32)
 

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.face_model import FaceModel
+from pipeline.render import vertex_normals
 
 F64 = NDArray[np.float64]
 
@@ -25,15 +26,6 @@ def ply_bytes(vertices: F64, faces: NDArray[np.int64]) -> bytes:
     f["n"] = 3
     f["i"] = faces
     return head + v + f.tobytes()
-
-
-def vertex_normals(v: F64, f: NDArray[np.int64]) -> F64:
-    """Area-weighted unit vertex normals (bincount accumulation: much faster than np.add.at)."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    idx = np.asarray(f, dtype=np.int64).ravel()
-    w = np.repeat(fn, 3, axis=0)
-    n = np.stack([np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def glb_bytes(model: FaceModel) -> bytes:

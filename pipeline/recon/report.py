@@ -10,8 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.geometry import Intrinsics, apply, invert
-from pipeline.recon.outputs import vertex_normals
-from pipeline.render import Lighting, Renderer
+from pipeline.render import Lighting, Renderer, vertex_normals
 
 if TYPE_CHECKING:
     from pipeline.recon.run import ReconResult
