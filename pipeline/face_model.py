@@ -8,8 +8,6 @@ preserves vertex order exactly (the animation builds its springs on these indice
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import PipelineError
+from pipeline.session_format import write_atomic
 
 OBJ_NAME = "face.obj"
 MTL_NAME = "face.mtl"
@@ -65,17 +64,6 @@ class FaceModel:
         self.landmarks = {k: np.asarray(p, dtype=np.float64).reshape(3) for k, p in self.landmarks.items()}
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def obj_text(model: FaceModel, mtl_name: str = MTL_NAME) -> str:
     """OBJ text with ``v`` and ``vt`` sharing indices (``f a/a b/b c/c``)."""
     lines = [f"# face model, model frame, mm; {len(model.vertices)} vertices, {len(model.faces)} faces",
@@ -109,7 +97,7 @@ def save_face_model(out_dir: Path | str, model: FaceModel) -> list[Path]:
     paths = []
     for name, data in files.items():
         p = out / name
-        _write_atomic(p, data)
+        write_atomic(p, data)
         paths.append(p)
     return paths
 
