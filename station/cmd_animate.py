@@ -1,6 +1,8 @@
 """``station animate MODEL (--expression NAME | --timeline FILE) --out DIR``: animate a face model.
 
 MODEL is a reconstruction output folder (face.obj, face.mtl, face_texture.png, landmarks.json).
+The physics runs on a simulation mesh decimated to --sim-elements triangles; the full-resolution
+textured mesh follows it through an embedding.
 Writes face_animated.glb, expression_<name>.png (front | 60°), dynamics.png (APNG) and animation.json.
 """
 
@@ -11,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.anim.animate import animate_model
+from pipeline.anim.animate import SIM_ELEMENTS, animate_model
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS
 
 
@@ -23,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         expressions = ()
     summary = animate_model(Path(args.model), Path(args.out), expressions, timeline=args.timeline,
-                            render=not args.no_render)
+                            render=not args.no_render, sim_elements=args.sim_elements or None)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -33,6 +35,9 @@ def run(args: argparse.Namespace) -> int:
         if "timeline" in summary:
             t = summary["timeline"]
             print(f"timeline: {t['frames']} frames over {t['duration_s']:.2f} s")
+        m = summary["simulation_mesh"]
+        print(f"physics on {m['triangles']} tissue elements, {summary['render_mesh']['vertices']} render vertices "
+              f"embedded (largest offset {summary['embedding']['max_offset_mm']} mm)")
         print(f"wrote {', '.join(summary['files'])} and animation.json to {args.out}")
     return 0
 
@@ -46,6 +51,9 @@ def register(subparsers: Any) -> None:
     g.add_argument("--timeline", metavar="FILE",
                    help="JSON timeline: {\"keyframes\": [{\"time_s\": 0, \"aus\": {...}}]}")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--sim-elements", type=int, default=SIM_ELEMENTS, metavar="N",
+                   help=f"triangles of the simulation mesh (default {SIM_ELEMENTS}, the paper's size; "
+                        "0 = simulate the full mesh)")
     p.add_argument("--no-render", action="store_true", help="skip the PNG/APNG renders")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)

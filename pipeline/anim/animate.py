@@ -1,7 +1,11 @@
 """The animation stage end to end: face model folder in, expressions / timeline, GLB, renders, APNG out.
 
-``animate_model`` is what ``station animate`` and ``station demo`` call. Every file is written
-atomically and ``animation.json`` (the summary) is written last, so a folder holding it is complete.
+``animate_model`` is what ``station animate`` and ``station demo`` call. As in production tools the
+simulation mesh is separate from the render mesh: the physics runs on the input surface decimated to
+about the paper's size (``SIM_ELEMENTS`` triangles, quadric decimation with the border held), and the
+full-resolution textured mesh follows it through an embedding (``pipeline.anim.embed``). Every file is
+written atomically and ``animation.json`` (the summary) is written last, so a folder holding it is
+complete.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,22 +22,55 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.anim.apng import encode_apng
+from pipeline.anim.embed import Embedding, bind, deform
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face, FaceConfig, build_face
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS, controls_from_aus, parse_timeline
 from pipeline.anim.gltf import build_glb, write_atomic
 from pipeline.anim.simulate import FRAME_S, run_timeline, run_to_equilibrium
+from pipeline.anim.skin import weld_vertices
 from pipeline.face_model import FaceModel, load_face_model
 from pipeline.geometry import Intrinsics, homogeneous, rot_y
+from pipeline.recon.metrics import MeshDistance
+from pipeline.recon.reduce import ReduceConfig, reduce_mesh
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
 RENDER_SIZE = 480
 SUMMARY_NAME = "animation.json"
+SIM_ELEMENTS = 7200          # simulation triangles (tissue elements): the paper's adaptively reduced size
 
 
-def _to_input(face: Face, x: F64) -> F64:
-    """Epidermis node positions mapped back to the input (unwelded) vertex order."""
-    return x[: face.skin.nv][face.skin.weld]
+def simulation_mesh(vertices: F64, faces: I64, target_triangles: int | None) -> tuple[F64, I64]:
+    """The simulation surface: the input welded (UV seams closed) and, if it has more than
+    ``target_triangles`` (+5 %), decimated to about that many by quadric error decimation with the
+    border held (pipeline.recon.reduce). vertices (N, 3) model frame mm, faces (M, 3)."""
+    wv, weld = weld_vertices(vertices)
+    wf = weld[np.asarray(faces, dtype=np.int64)]
+    wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
+    if target_triangles is None or len(wf) <= 1.05 * target_triangles:
+        return wv, wf
+    if target_triangles < 100:
+        raise AnimationError(f"simulation mesh of {target_triangles} triangles is too coarse for a face; "
+                             "use at least 100 (the paper used about 7,200)")
+    # reduce_mesh aims at a vertex count; with the border and the topology kept, 2V - F is nearly
+    # invariant (Euler), so the vertex target for the wanted triangle count follows from the input,
+    # corrected by what the decimation actually gave (held borders make it miss by a few per cent).
+    n_used = len(np.unique(wf))
+    v_target = 0.5 * (target_triangles + 2 * n_used - len(wf))
+    red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used))
+    for _ in range(3):
+        miss = len(red.faces) - target_triangles
+        if abs(miss) <= 0.02 * target_triangles:
+            break
+        v_target -= 0.5 * miss
+        red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used))
+    return red.vertices, red.faces
+
+
+def _snap(points: F64, vertices: F64, faces: I64) -> F64:
+    """Closest points (L, 3) mm on the triangle mesh."""
+    return MeshDistance(vertices, faces, k=8).closest(points)[0]
 
 
 def _camera(model: FaceModel, yaw_deg: float) -> tuple[Intrinsics, F64]:
@@ -89,11 +127,64 @@ def _png(path: Path, rgb: NDArray[np.uint8]) -> None:
     write_atomic(path, buf.tobytes())
 
 
+@dataclass
+class Simulation:
+    """The physics on its simulation mesh and the embeddings that carry its motion to the render mesh
+    (the input's full-resolution vertices) and to the input landmarks (``face.landmark_names`` order)."""
+
+    face: Face
+    render: Embedding
+    landmarks: Embedding
+    landmark_snap_mm: float      # largest landmark move when snapped to the simulation surface
+    decimate_s: float
+    build_s: float
+    bind_s: float
+
+    def render_positions(self, x: F64) -> F64:
+        """Render vertices (N_in, 3) mm for node positions ``x`` (all nodes, or the epidermis (nv, 3))."""
+        return deform(self.render, x[: self.face.skin.nv], self.face.skin.surface_faces)
+
+    def landmark_positions(self, x: F64) -> F64:
+        """Input landmarks (L, 3) mm carried by node positions ``x``."""
+        return deform(self.landmarks, x[: self.face.skin.nv], self.face.skin.surface_faces)
+
+
+def prepare_simulation(model: FaceModel, sim_elements: int | None = SIM_ELEMENTS,
+                       config: FaceConfig | None = None) -> Simulation:
+    """Decimate the model to the simulation mesh, snap the landmarks to it, build the face and bind
+    the full-resolution vertices and the landmarks to its epidermis."""
+    t0 = time.perf_counter()
+    sim_v, sim_f = simulation_mesh(model.vertices, model.faces, sim_elements)
+    t1 = time.perf_counter()
+    names = sorted(model.landmarks)
+    pts = np.array([model.landmarks[k] for k in names]).reshape(-1, 3)
+    snapped = _snap(pts, sim_v, sim_f) if len(pts) else pts
+    face = build_face(sim_v, sim_f, dict(zip(names, snapped, strict=True)), config)
+    t2 = time.perf_counter()
+    epi, sf = face.skin.rest[: face.skin.nv], face.skin.surface_faces
+    render = bind(model.vertices, epi, sf)
+    lm = bind(np.array([model.landmarks[k] for k in face.landmark_names]).reshape(-1, 3), epi, sf)
+    snap = float(np.linalg.norm(snapped - pts, axis=1).max()) if len(pts) else 0.0
+    return Simulation(face, render, lm, snap, t1 - t0, t2 - t1, time.perf_counter() - t2)
+
+
+def _embedding_report(emb: Embedding, seconds: float) -> dict[str, float]:
+    """How far the render vertices sit from the simulation surface (mm) and the binding time (s)."""
+    off = np.abs(emb.offset)
+    return {"max_offset_mm": round(float(off.max()), 3) if len(off) else 0.0,
+            "rms_offset_mm": round(float(np.sqrt(np.mean(off**2))), 3) if len(off) else 0.0,
+            "max_residual_mm": round(float(np.abs(emb.residual).max()), 6) if len(off) else 0.0,
+            "bind_s": round(seconds, 3)}
+
+
 def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Sequence[str] = ALL_BASIC, *,
                   timeline: Path | str | None = None, config: FaceConfig | None = None,
-                  render: bool = True, max_steps: int = 240) -> dict[str, Any]:
+                  render: bool = True, max_steps: int = 240,
+                  sim_elements: int | None = SIM_ELEMENTS) -> dict[str, Any]:
     """Animate the face model in ``model_dir`` (load_face_model) and write results to ``out_dir``.
 
+    The physics runs on the input decimated to ``sim_elements`` triangles (None: the input as is);
+    landmarks are snapped to that surface, and the full-resolution mesh is driven by an embedding.
     Writes ``face_animated.glb`` (texture, one morph target per expression, timeline track),
     ``expression_<name>.png`` (front | 60°, like the paper's Fig. 12), ``dynamics.png`` (APNG of the
     deformation over time, Fig. 13) and ``animation.json``. Returns the summary dict.
@@ -111,38 +202,48 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
     model = load_face_model(model_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    face = build_face(model.vertices, model.faces, model.landmarks, config)
-    t_build = time.perf_counter() - t0
+    sim = prepare_simulation(model, sim_elements, config)
+    face, sf = sim.face, sim.face.skin.surface_faces
     summary: dict[str, Any] = {"model": str(model_dir), "vertices": int(face.skin.nv),
-                               "tissue_elements": int(len(face.skin.surface_faces)),
+                               "tissue_elements": int(len(sf)),
                                "nodes": int(face.n), "springs": int(len(face.skin.springs)),
-                               "skull_fit": face.skull.params(), "build_s": round(t_build, 3),
+                               "simulation_mesh": {"target_triangles": sim_elements, "triangles": int(len(sf)),
+                                                   "vertices": int(face.skin.nv),
+                                                   "decimate_s": round(sim.decimate_s, 3),
+                                                   "landmark_snap_max_mm": round(sim.landmark_snap_mm, 3)},
+                               "render_mesh": {"vertices": int(len(model.vertices)),
+                                               "triangles": int(len(model.faces))},
+                               "embedding": _embedding_report(sim.render, sim.bind_s),
+                               "skull_fit": face.skull.params(), "build_s": round(sim.build_s, 3),
                                "expressions": {}}
     targets: dict[str, F64] = {}
     names = face.landmark_names
-    lm0 = face.landmark_positions(face.skin.rest)
+    lm0 = sim.landmark_positions(face.skin.rest)
     first_traj: list[F64] = []
     for name in expressions:
+        t_expr = time.perf_counter()
         act, jaw = controls_from_aus(BASIC_EXPRESSIONS[name])
         res = run_to_equilibrium(face, act, jaw, max_steps=max_steps, record_every=2 if not first_traj else 0)
         if not first_traj:
             first_traj = res.trajectory
         if not np.all(np.isfinite(res.x)):
             raise AnimationError(f"expression {name}: the simulation produced non-finite positions")
-        targets[name] = _to_input(face, res.x)
-        d = face.landmark_positions(res.x) - lm0
+        targets[name] = sim.render_positions(res.x)
+        d = sim.landmark_positions(res.x) - lm0
         summary["expressions"][name] = {
             "aus": {f"AU{k}": v for k, v in BASIC_EXPRESSIONS[name].items()}, "steps": res.steps,
             "at_equilibrium": res.at_equilibrium, "max_displacement_mm": round(res.max_displacement_mm, 2),
+            "max_render_displacement_mm": round(float(
+                np.linalg.norm(targets[name] - model.vertices, axis=1).max()), 2),
             "inverted_elements": res.inverted, "inverted_border_elements": res.inverted_border,
             "kinetic_energy_uJ": res.info.kinetic_energy_uJ, "residual_mN": round(res.info.residual_mN, 1),
+            "seconds": round(time.perf_counter() - t_expr, 2),
             "landmark_displacement_mm": {n: [round(float(c), 2) for c in d[i]] for i, n in enumerate(names)}}
     tl = None
     if keys is not None:
         times, frames, infos = run_timeline(face, keys)
         sel = slice(None, None, 2)                       # 30 frames/s in the file
-        tl = (times[sel], [_to_input(face, np.concatenate([f, face.skin.rest[face.skin.nv:]]))
-                           for f in frames[sel]])
+        tl = (times[sel], [sim.render_positions(f) for f in frames[sel]])
         summary["timeline"] = {"file": str(timeline), "frames": len(frames), "duration_s": float(times[-1]),
                                "final_kinetic_energy_uJ": infos[-1].kinetic_energy_uJ}
     write_atomic(out / "face_animated.glb", build_glb(model.vertices, model.faces, model.uv, model.texture,
@@ -154,11 +255,7 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
         for name, row in zip(["neutral", *targets], shots, strict=True):
             _png(out / f"expression_{name}.png", np.concatenate(row, axis=1))
             files.append(f"expression_{name}.png")
-        if tl is not None:
-            seq = tl[1]
-        else:
-            seq = [model.vertices] + [_to_input(face, np.concatenate([f, face.skin.rest[face.skin.nv:]]))
-                                      for f in first_traj]
+        seq = tl[1] if tl is not None else [model.vertices] + [sim.render_positions(f) for f in first_traj]
         if seq:
             frames_rgb = [row[0] for row in render_views(model, seq, (30.0,))]
             write_atomic(out / "dynamics.png", encode_apng(frames_rgb, 30.0))
