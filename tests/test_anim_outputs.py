@@ -99,6 +99,22 @@ def test_renders_and_apng(result: tuple[Path, dict[str, object]]) -> None:
     assert (out / "animation.json").is_file() and summary["files"]
 
 
+@pytest.mark.slow
+def test_decimated_simulation_drives_the_full_mesh(tmp_path: Path) -> None:
+    """`station animate --sim-elements N`: the physics runs on about N triangles and the glb still
+    carries every input vertex, each morph target moving the face."""
+    save_test_model(tmp_path / "m", 1200)
+    assert main(["animate", str(tmp_path / "m"), "--expression", "happiness", "--out", str(tmp_path / "o"),
+                 "--sim-elements", "500", "--no-render"]) == 0
+    s = json.loads((tmp_path / "o" / "animation.json").read_text())
+    assert abs(s["tissue_elements"] - 500) <= 25 < s["render_mesh"]["triangles"] - 500
+    doc, binchunk = read_glb((tmp_path / "o" / "face_animated.glb").read_bytes())
+    prim = doc["meshes"][0]["primitives"][0]
+    assert doc["accessors"][prim["attributes"]["POSITION"]]["count"] == s["render_mesh"]["vertices"]
+    d = np.linalg.norm(accessor_array(doc, binchunk, prim["targets"][0]["POSITION"]), axis=1)
+    assert 1.0 < d.max() < 20.0
+
+
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["animate", str(tmp_path / "nope"), "--expression", "happiness", "--out", str(tmp_path / "o")]) == 2
     assert "missing face.obj" in capsys.readouterr().err
