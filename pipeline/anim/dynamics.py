@@ -37,6 +37,7 @@ N_MUSCLES = len(MUSCLES)
 NEAR_FLAT = 0.05             # elements flatter than this at a step's start may pass through flat
 JAW_SPEED_DEG_S = 120.0      # fastest jaw rotation (full AU27 opening in 0.1 s)
 CONTACT_MN_PER_MM = 200.0    # skull contact penalty per node (the projection afterwards is the guarantee)
+CONTACT_RADIUS = 1.5         # nodes within this normalised bone radius are contact candidates
 DEGENERATE_FRACTION = 0.05   # tetrahedra below this fraction of the median rest volume are slivers
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
 
@@ -45,8 +46,14 @@ VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-se
 class StepInfo:
     kinetic_energy_uJ: float    # ½ Σ m v² in kg·mm²/s² = µJ
     max_speed_mm_s: float
-    residual_mN: float          # max force imbalance on a free node (implicit: of the step's equation)
+    residual_mN: float          # max static force imbalance F_ela − F_mus (+ contact) on a free node, mN
     iterations: int
+    step_residual_mN: float = 0.0   # implicit: max imbalance of the step's own equation (inertia included)
+
+
+def _cross_rows(a: F64, b: F64) -> F64:
+    """Cross products of column vectors stored as rows (3, N)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 class Springs:
@@ -60,7 +67,6 @@ class Springs:
         rows = np.r_[np.arange(m), np.arange(m)]
         self.G = sp.csr_matrix((np.r_[np.ones(m), -np.ones(m)], (rows, np.r_[e[:, 0], e[:, 1]])),
                                shape=(m, self.n))
-        self.GT = self.G.T.tocsr()
         self.d = s.rest_len
         self.k0 = face.k0
         self.a2 = 2.0 * s.a
@@ -79,47 +85,62 @@ class Springs:
         self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
         # tetrahedra that must never invert: tissue (not cut by the lip line) with no prescribed node
         self.tissue = (face.tet_scale[keep] == 1.0) & ~face.kinematic[t].any(1)
-        nt = len(t)
-        cols = t.T.ravel()
-        self.Gt = sp.csr_matrix((np.ones(4 * nt), (cols, np.arange(4 * nt))), shape=(self.n, 4 * nt))
-
-    def inverted_mask(self, x: F64) -> NDArray[np.bool_]:
-        """Tissue tetrahedra (of the volume term) inverted or nearly flat at ``x``."""
-        t = self.tets
-        p0 = x[t[:, 0]]
-        v = np.einsum("ij,ij->i", np.cross(x[t[:, 1]] - p0, x[t[:, 2]] - p0), x[t[:, 3]] - p0)
-        return (v / self.V0 <= NEAR_FLAT) & self.tissue
+        self.e0, self.e1 = e[:, 0].copy(), e[:, 1].copy()
+        self.t0, self.t1, self.t2, self.t3 = (t[:, i].copy() for i in range(4))
+        self.scatter = np.concatenate([self.e0, self.e1, self.t0, self.t1, self.t2, self.t3])
+        self.last_ratio = np.ones(len(t))   # V/V0 per tetrahedron at the last evaluation
+        self.last_tension = np.zeros(m)     # spring tensions (mN) at the last evaluation
 
     def energy_grad(self, x: F64, tether: tuple[F64, F64],
                     exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
-        """Elastic energy (µJ), gradient (n, 3) mN, and spring tensions (S,) mN at positions x."""
-        dx = self.G @ x
-        L = np.sqrt(np.einsum("ij,ij->i", dx, dx))
-        eps = (L - self.d) / self.d
-        u1 = 1.0 + np.abs(eps)
-        p = u1 ** self.a2
-        tension = self.k0 * p * eps
-        a2 = self.a2
-        w = self.k0 * self.d * ((p * u1 * u1 - 1.0) / (a2 + 2.0) - (p * u1 - 1.0) / (a2 + 1.0))
-        g = self.GT @ (dx * (tension / np.maximum(L, 1e-12))[:, None])
+        """Elastic energy (µJ), gradient (n, 3) mN, and spring tensions (S,) mN at positions x,
+        bone tethers included."""
+        e, g = self.elastic(x, exempt)
+        e_t, g_t = self.tether(x, tether)
+        return e + e_t, g + g_t, self.last_tension
+
+    def tether(self, x: F64, tether: tuple[F64, F64]) -> tuple[float, F64]:
+        """Bone-tether energy (µJ) and gradient (n, 3) mN for tether targets and normals (A, 3)."""
         target, nrm = tether
         r = x[self.tn] - target
         rn = np.einsum("ij,ij->i", r, nrm)
-        g[self.tn] += self.tk[:, None] * r + ((self.tkn - self.tk) * rn)[:, None] * nrm
-        t = self.tets
-        p0 = x[t[:, 0]]
-        e1, e2, e3 = x[t[:, 1]] - p0, x[t[:, 2]] - p0, x[t[:, 3]] - p0
-        c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
-        ratio = np.einsum("ij,ij->i", c12, e3) / (6.0 * self.V0)
+        g = np.zeros_like(x)
+        g[self.tn] = self.tk[:, None] * r + ((self.tkn - self.tk) * rn)[:, None] * nrm
+        e = float(0.5 * (self.tk * np.einsum("ij,ij->i", r, r)).sum() + 0.5 * ((self.tkn - self.tk) * rn * rn).sum())
+        return e, g
+
+    def elastic(self, x: F64, exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64]:
+        """Spring and volume energy (µJ) and gradient (n, 3) mN at x; ``inf`` when a tissue
+        tetrahedron not in ``exempt`` is inverted. Sets ``last_ratio`` (V/V0) and ``last_tension``.
+
+        Computed on coordinate rows (3, ·) and scattered by one bincount per axis (faster than
+        row-major cross products and sparse incidence products at this size)."""
+        X = np.ascontiguousarray(x.T)
+        dx = X[:, self.e0] - X[:, self.e1]
+        L = np.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
+        eps = (L - self.d) / self.d
+        u1 = 1.0 + np.abs(eps)
+        p = np.exp(self.a2 * np.log(u1))
+        self.last_tension = tension = self.k0 * p * eps
+        a2 = self.a2
+        w = self.k0 * self.d * ((p * u1 * u1 - 1.0) / (a2 + 2.0) - (p * u1 - 1.0) / (a2 + 1.0))
+        fs = dx * (tension / np.maximum(L, 1e-12))
+        P0 = X[:, self.t0]
+        e1, e2, e3 = X[:, self.t1] - P0, X[:, self.t2] - P0, X[:, self.t3] - P0
+        c23 = _cross_rows(e2, e3)
+        c31 = _cross_rows(e3, e1)
+        c12 = _cross_rows(e1, e2)
+        self.last_ratio = ratio = (c12[0] * e3[0] + c12[1] * e3[1] + c12[2] * e3[2]) / (6.0 * self.V0)
         if exempt is not None and np.any((ratio <= 0.0) & self.tissue & ~exempt):
-            return np.inf, g, tension                  # a newly inverted element: the line search backs off
+            return np.inf, np.zeros_like(x)   # a newly inverted element: the line search backs off
         lr = ratio - 1.0
-        dEdV = (self.kv * lr / self.V0)[:, None] / 6.0
-        gv = np.concatenate([-(c23 + c31 + c12) * dEdV, c23 * dEdV, c31 * dEdV, c12 * dEdV])
-        g = g + self.Gt @ gv
-        e = float(w.sum() + 0.5 * (self.tk * np.einsum("ij,ij->i", r, r)).sum()
-                  + 0.5 * ((self.tkn - self.tk) * rn * rn).sum() + 0.5 * (self.kv * lr * lr).sum())
-        return e, g, tension
+        dEdV = self.kv * lr / (6.0 * self.V0)
+        g1, g2, g3 = c23 * dEdV, c31 * dEdV, c12 * dEdV
+        weights = np.concatenate([fs, -fs, -(g1 + g2 + g3), g1, g2, g3], axis=1)
+        g = np.empty_like(x)
+        for k in range(3):
+            g[:, k] = np.bincount(self.scatter, weights=weights[k], minlength=self.n)
+        return float(w.sum() + 0.5 * (self.kv * lr * lr).sum()), g
 
     def laplacian(self) -> sp.csr_matrix:
         """Σ (k0/d) (e_i − e_j)(e_i − e_j)ᵀ + tether diagonal: the rest stiffness, per coordinate."""
@@ -154,6 +175,11 @@ class _Solver:
         self.jaw_now = 0.0
         self.free = ~face.kinematic
         self.time = 0.0
+        # nodes near the bone (normalised radius < CONTACT_RADIUS at the last step's end): the only
+        # ones the contact term and the pull-back have to look at
+        self.near = np.ones(face.n, dtype=bool)
+        self.contact_nodes = np.zeros(0, dtype=np.int64)
+        self.contact_normals = np.zeros((0, 3))
 
     def set_controls(self, activations: F64, jaw: float) -> None:
         """Muscle activations (23,) and jaw opening, each clipped to 0..1."""
@@ -171,24 +197,70 @@ class _Solver:
             kin[~self.free] = self.face.skull.project_out(kin[~self.free])[0]
         return kin, self.face.attach_targets(self.jaw_now)
 
+    def _contact(self, z: F64) -> tuple[float, F64]:
+        """Skull contact penalty (µJ) and gradient (n, 3) mN, evaluated on the nodes near bone."""
+        g = np.zeros_like(z)
+        e, g[self.near] = self.face.skull.contact(z[self.near], CONTACT_MN_PER_MM)
+        return e, g
+
+    def _pull_back(self, x_new: F64) -> tuple[F64, NDArray[np.bool_]]:
+        """Nodes that entered the skull moved back along their path (all nodes checked), and the
+        near-bone set refreshed for the next step."""
+        val = self.face.skull.inside_value(x_new)
+        self.near = val < CONTACT_RADIUS**2
+        moved = np.zeros(len(x_new), dtype=bool)
+        inside = val < 1.0
+        if inside.any():
+            x_new = x_new.copy()
+            x_new[inside], moved[inside] = self.face.skull.pull_back(self.x[inside], x_new[inside])
+        return x_new, moved
+
+    def _set_contact(self, x: F64, moved: NDArray[np.bool_]) -> None:
+        """Nodes the pull-back had to move are in contact: keep them and their outward bone normal
+        (finite-difference gradient of the inside value) so the next step cannot push them in."""
+        idx = np.nonzero(moved)[0]
+        p = x[idx]
+        eps = 1e-3
+        grad = np.stack([(self.face.skull.inside_value(p + eps * np.eye(3)[k])
+                          - self.face.skull.inside_value(p - eps * np.eye(3)[k])) / (2 * eps) for k in range(3)], 1)
+        self.contact_nodes = idx
+        self.contact_normals = grad / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)[:, None]
+
+    def _unilateral(self, d: F64) -> F64:
+        """``d`` with the inward (into-bone) component removed at the contact nodes."""
+        c, nrm = self.contact_nodes, self.contact_normals
+        if len(c):
+            dn = np.einsum("ij,ij->i", d[c], nrm)
+            d = d.copy()
+            d[c] -= np.minimum(dn, 0.0)[:, None] * nrm
+        return d
+
     def _finish(self, x_new: F64, iterations: int, tether: tuple[F64, F64],
-                residual: float | None = None) -> StepInfo:
+                static_grad: F64 | None = None, step_residual: float = 0.0) -> StepInfo:
         kin = x_new[~self.free].copy()
-        x_new, moved = self.face.skull.pull_back(self.x, x_new)
+        x_new, moved = self._pull_back(x_new)
         x_new[~self.free] = kin                 # kinematic nodes follow the bone by definition
         moved &= self.free
+        self._set_contact(x_new, moved)
         v = (x_new - self.x) / self.dt
         v[moved] = 0.0
         v[~self.free] = 0.0
         self.x, self.v = x_new, v
         self.time += self.dt
-        if residual is None:
+        if static_grad is None:
             _, g, _ = self.springs.energy_grad(x_new, tether)
-            f_mus = self.face.muscles.forces(x_new, self.act, self.face.n)
-            r = np.linalg.norm((g - f_mus)[self.free & ~moved], axis=1)
-            residual = float(r.max()) if len(r) else 0.0
+            static_grad = g + self._contact(x_new)[1] - self.face.muscles.forces(x_new, self.act, self.face.n)
+        # at contact nodes the bone carries the force that presses into it (a reaction, not an imbalance)
+        c, nrm = self.contact_nodes, self.contact_normals
+        if len(c):
+            static_grad = static_grad.copy()
+            gn = np.einsum("ij,ij->i", static_grad[c], nrm)
+            static_grad[c] -= np.maximum(gn, 0.0)[:, None] * nrm
+        r = np.linalg.norm(static_grad[self.free & ~moved], axis=1)
+        self.static_residual = np.where((self.free & ~moved)[:, None], static_grad, 0.0)
         speed = np.linalg.norm(v, axis=1)
-        return StepInfo(float(0.5 * (self.m * speed**2).sum()), float(speed.max()), residual, iterations)
+        return StepInfo(float(0.5 * (self.m * speed**2).sum()), float(speed.max()),
+                        float(r.max()) if len(r) else 0.0, iterations, step_residual)
 
     def kinetic_energy(self) -> float:
         return float(0.5 * (self.m * (self.v**2).sum(1)).sum())
@@ -209,9 +281,13 @@ class SymplecticEuler(_Solver):
 
 
 class ImplicitEuler(_Solver):
-    """Backward Euler by prefactored L-BFGS on the incremental potential (stable at h = 1/60 s)."""
+    """Backward Euler by prefactored L-BFGS on the incremental potential (stable at h = 1/60 s).
 
-    def __init__(self, face: Face, dt: float = 1.0 / 60.0, max_iterations: int = 3,
+    Each step starts from the current positions, whose elastic energy and gradient are kept from the
+    previous step's last evaluation, so the usual step costs ONE energy evaluation and one
+    prefactored solve (the first quasi-Newton iterate is then the linearly implicit Euler step)."""
+
+    def __init__(self, face: Face, dt: float = 1.0 / 60.0, max_iterations: int = 1,
                  tolerance_mN: float = 1e-3, history: int = 4) -> None:
         super().__init__(face, dt)
         h = self.dt
@@ -220,45 +296,71 @@ class ImplicitEuler(_Solver):
         fi = np.nonzero(self.free)[0]
         self.fi = fi
         self.lu = sla.splu(A[fi][:, fi].tocsc(), permc_spec="MMD_AT_PLUS_A")
-        self._exempt: NDArray[np.bool_] | None = None
         self.max_iterations = max_iterations
         self.tolerance = tolerance_mN
         self.history = history
-
-    def _energy(self, z: F64, y: F64, tether: tuple[F64, F64], f_mus: F64) -> tuple[float, F64]:
-        e, g, _ = self.springs.energy_grad(z, tether, self._exempt)
-        ec, gc = self.face.skull.contact(z, CONTACT_MN_PER_MM)
-        e += ec
-        g = g + gc
-        dz = z - y
-        e += 0.5 * float((self.minert * np.einsum("ij,ij->i", dz, dz)).sum()) - float((f_mus * z).sum())
-        g = g + self.minert[:, None] * dz - f_mus
-        return e, g
+        self.static_residual = np.zeros_like(self.x)
+        # elastic energy, gradient and V/V0 at self.x (valid while self.x is unchanged)
+        self._cache: tuple[F64, float, F64, F64] | None = None
+        self._last: tuple[F64, float, F64, F64] = (self.x, np.nan, self.x, self.springs.last_ratio)
 
     def _apply_h0(self, q: F64) -> F64:
         out = np.zeros_like(q)
-        out[self.fi] = self.lu.solve(q[self.fi])
+        out[self.fi] = self.lu.solve(np.asfortranarray(q[self.fi]))
         return out
+
+    def static_correction_mm(self) -> float:
+        """Largest node move the remaining static force imbalance asks for, ‖A⁻¹ r‖∞ (mm), with A the
+        prefactored rest stiffness (+ inertia, 0.03 % of it at 1/60 s): the distance still to go."""
+        return float(np.linalg.norm(self._apply_h0(self.static_residual), axis=1).max())
+
+    def _elastic(self, z: F64, tether: tuple[F64, F64], exempt: NDArray[np.bool_] | None) -> tuple[float, F64]:
+        sp_ = self.springs
+        if exempt is None and self._cache is not None and self._cache[0] is z:
+            self._last = self._cache
+            _, e, g, sp_.last_ratio = self._cache
+            e_t, g_t = sp_.tether(z, tether)
+            return e + e_t, g + g_t
+        e, g = sp_.elastic(z, exempt)
+        if not np.isfinite(e):
+            return e, g
+        e_t, g_t = sp_.tether(z, tether)
+        self._last = (z, e, g, sp_.last_ratio)
+        return e + e_t, g + g_t
+
+    def _energy(self, z: F64, y: F64, tether: tuple[F64, F64], f_mus: F64,
+                exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
+        """Incremental potential (µJ), its gradient and the static part of the gradient (mN)."""
+        e, g = self._elastic(z, tether, exempt)
+        if not np.isfinite(e):
+            return e, g, g
+        ec, gc = self._contact(z)
+        dz = z - y
+        gs = g + gc - f_mus
+        e += ec + 0.5 * float((self.minert * np.einsum("ij,ij->i", dz, dz)).sum()) - float((f_mus * z).sum())
+        return e, gs + self.minert[:, None] * dz, gs
 
     def step(self) -> StepInfo:
         h = self.dt
         kin, tether = self._targets()
         f_mus = self.face.muscles.forces(self.x, self.act, self.face.n)
         y = self.x + h * self.v / (1.0 + h * self.c)[:, None]
-        z = self.x.copy()
-        z[~self.free] = kin[~self.free]
-        # elements already inverted when the step starts (only a prescribed jaw move can do that) may
-        # recover; no iteration may invert another one
-        self._exempt = self.springs.inverted_mask(z)
-        z_pred = y.copy()
-        z_pred[~self.free] = kin[~self.free]
-        e, g = self._energy(z_pred, y, tether, f_mus)
-        if np.isfinite(e):
-            z = z_pred
-        if not np.isfinite(e):                 # the inertial guess inverts an element: start from x
+        if np.array_equal(self.x[~self.free], kin[~self.free]):
+            z = self.x                                   # the cached evaluation applies
+        else:
             z = self.x.copy()
             z[~self.free] = kin[~self.free]
-            e, g = self._energy(z, y, tether, f_mus)
+        e, g, gs = self._energy(z, y, tether, f_mus)
+        # elements already inverted when the step starts (only a prescribed jaw move can do that) may
+        # recover; no iteration may invert another one
+        exempt = (self.springs.last_ratio <= NEAR_FLAT) & self.springs.tissue
+        if self.max_iterations > 1:
+            # several iterations: the inertial prediction y is the better start when it is admissible
+            z_pred = y.copy()
+            z_pred[~self.free] = kin[~self.free]
+            e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
+            if np.isfinite(e_p):
+                z, e, g, gs = z_pred, e_p, g_p, gs_p
         g[~self.free] = 0.0
         S: list[F64] = []
         Y: list[F64] = []
@@ -279,17 +381,17 @@ class ImplicitEuler(_Solver):
             for (s_, y_), (rho, al) in zip(zip(S, Y, strict=True), reversed(alphas), strict=True):
                 be = rho * float((y_ * r).sum())
                 r += (al - be) * s_
-            d = -r
+            d = self._unilateral(-r)
             slope = float((g * d).sum())
             if slope >= 0:                                     # not a descent direction: restart
                 S.clear()
                 Y.clear()
-                d = -self._apply_h0(g)
+                d = self._unilateral(-self._apply_h0(g))
                 slope = float((g * d).sum())
             t = 1.0
             for _ in range(16):
                 z_new = z + t * d
-                e_new, g_new = self._energy(z_new, y, tether, f_mus)
+                e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, exempt)
                 if np.isfinite(e_new) and e_new <= e + 1e-4 * t * slope:
                     break
                 t *= 0.5
@@ -303,9 +405,12 @@ class ImplicitEuler(_Solver):
                 if len(S) > self.history:
                     S.pop(0)
                     Y.pop(0)
-            z, e, g = z_new, e_new, g_new
-        # residual: largest force imbalance of the step's own equation (inertia included), mN
-        return self._finish(z, it, tether, float(np.linalg.norm(g, axis=1).max()))
+            z, e, g, gs = z_new, e_new, g_new, gs_new
+        cache = self._last
+        info = self._finish(z, it, tether, gs, float(np.linalg.norm(g, axis=1).max()))
+        # the last evaluation describes the new state unless the bone moved a node
+        self._cache = cache if cache[0] is z and self.x is z else None
+        return info
 
 
 def stable_symplectic_dt(face: Face, safety: float = 0.9) -> float:
@@ -315,4 +420,3 @@ def stable_symplectic_dt(face: Face, safety: float = 0.9) -> float:
     free = ~face.kinematic
     omega2 = float((row[free] / face.skin.mass[free]).max())
     return safety * 2.0 / np.sqrt(omega2)
-

@@ -1,8 +1,10 @@
 """Running the face: static expressions to equilibrium and keyframed timelines.
 
-Equilibrium is declared when the fastest node moves slower than ``speed_mm_s`` for ``hold`` steps in a
-row (kinetic energy is reported too); a run that does not get there within ``max_steps`` is reported
-as not at equilibrium, never silently accepted.
+Equilibrium is declared only when, for ``hold`` steps in a row, BOTH the fastest node moves slower than
+``speed_mm_s`` AND the remaining static force imbalance r = F_ela − F_mus (+ contact) is small: the move
+it still asks for, ‖A⁻¹ r‖∞ with A the prefactored rest stiffness, is below ``EQUILIBRIUM_MM``. Speed
+alone is not enough (a quasi-Newton solver can creep slowly with hundreds of mN left). Both figures are
+reported; a run that does not get there within ``max_steps`` is reported as not at equilibrium.
 """
 
 from __future__ import annotations
@@ -29,6 +31,11 @@ class RunResult:
     inverted_border: int         # elements touching the prescribed border, inverted (reported)
     max_displacement_mm: float
     trajectory: list[F64]        # epidermis positions (nv, 3) per recorded frame
+    correction_mm: float = float("nan")   # ‖A⁻¹ r‖∞ at the end: distance still to go (mm)
+    at_rest: bool = False        # the speed test alone held for ``hold`` steps (no force test)
+
+
+EQUILIBRIUM_MM = 0.1      # largest node move the remaining force may ask for at equilibrium
 
 
 STATIC_ITERATIONS = 8     # quasi-Newton iterations per frame when only the equilibrium matters
@@ -44,6 +51,8 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
     sim = solver or ImplicitEuler(face, FRAME_S, max_iterations=STATIC_ITERATIONS)
     sim.set_controls(activations, jaw)
     calm = 0
+    still = 0
+    corr = float("inf")
     traj: list[F64] = []
     info = StepInfo(0.0, 0.0, 0.0, 0)
     steps = 0
@@ -51,12 +60,18 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
         info = sim.step()
         if record_every and steps % record_every == 0:
             traj.append(sim.x[: face.skin.nv].copy())
-        calm = calm + 1 if info.max_speed_mm_s < speed_mm_s else 0
-        if calm >= hold:
+        # the residual check costs a solve: only when the speed test passes
+        slow = info.max_speed_mm_s < speed_mm_s
+        if slow:
+            corr = sim.static_correction_mm()
+        calm = calm + 1 if slow and corr < EQUILIBRIUM_MM else 0
+        still = still + 1 if slow else 0
+        if still >= hold:      # at rest: stop, and say whether the force test holds too
             break
+    corr = sim.static_correction_mm()
     disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())
     return RunResult(sim.x.copy(), steps, calm >= hold, info, face.inverted(sim.x),
-                     face.inverted_prescribed(sim.x), disp, traj)
+                     face.inverted_prescribed(sim.x), disp, traj, corr, still >= hold)
 
 
 def run_timeline(face: Face, keys: list[tuple[float, F64, float]], *, tail_s: float = 1.0,
