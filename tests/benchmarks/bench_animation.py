@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.anim.dynamics import ImplicitEuler, SymplecticEuler, stable_symplectic_dt  # noqa: E402
+from pipeline.anim.dynamics import ImplicitEuler, StepInfo, SymplecticEuler, stable_symplectic_dt  # noqa: E402
 from pipeline.anim.face import build_face  # noqa: E402
 from pipeline.anim.facs import BASIC_EXPRESSIONS, controls_from_aus  # noqa: E402
 from pipeline.anim.simulate import FRAME_S, run_to_equilibrium  # noqa: E402
@@ -45,16 +45,28 @@ def implicit(face: object, iterations: int, max_steps: int) -> dict[str, object]
     sim = ImplicitEuler(face, FRAME_S, max_iterations=iterations)  # type: ignore[arg-type]
     factor_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    iters: list[int] = []
+    step = sim.step
+
+    def counted() -> StepInfo:
+        info = step()
+        iters.append(info.iterations)
+        return info
+
+    sim.step = counted  # type: ignore[method-assign]
     res = run_to_equilibrium(face, act, jaw, max_steps=max_steps, solver=sim)  # type: ignore[arg-type]
     wall = time.perf_counter() - t0
     ms_step = 1000.0 * wall / res.steps
     return {"iterations_per_step": iterations, "dt_s": FRAME_S, "factorise_s": round(factor_s, 3),
             "ms_per_step": round(ms_step, 2), "fps": round(1000.0 / ms_step, 1),
-            "steps_to_equilibrium": res.steps, "at_equilibrium": res.at_equilibrium,
+            "steps_to_rest": res.steps, "at_rest": res.at_rest, "at_equilibrium": res.at_equilibrium,
+            "final_correction_mm": round(res.correction_mm, 3),
+            "mean_iterations": round(float(np.mean(iters)), 2) if iters else 0.0,
             "seconds_to_equilibrium_simulated": round(res.steps * FRAME_S, 3),
             "final_max_speed_mm_s": round(res.info.max_speed_mm_s, 3),
             "final_kinetic_energy_uJ": res.info.kinetic_energy_uJ,
             "final_residual_mN": round(res.info.residual_mN, 1),
+            "final_step_residual_mN": round(res.info.step_residual_mN, 1),
             "inverted_elements": res.inverted, "max_displacement_mm": round(res.max_displacement_mm, 2)}
 
 
