@@ -13,8 +13,12 @@ Solvers (time step h, s):
   solved by L-BFGS whose initial inverse Hessian is a prefactored sparse matrix
   A = (1+hc) M/h² + Σ (k0/d) ∇l∇lᵀ-free Laplacian + tethers (Liu et al. 2017, "Quasi-Newton methods
   for real-time simulation of hyperelastic materials"), with backtracking line search on E: every
-  iteration decreases the energy, so it cannot blow up at frame-sized steps.
-After each step nodes inside the skull are projected out and their velocity is zeroed.
+  iteration decreases the energy, so it cannot blow up at frame-sized steps. A step starts from the
+  current positions with the previous step's last evaluation reused (one evaluation and one solve
+  per iteration when the first trial is accepted).
+After each step nodes inside the skull are pulled back along their path and their velocity is zeroed;
+they become contact nodes, and the next step's search directions have no into-bone component there
+(an active set: without it the solver pushed the same nodes in every frame, a limit cycle).
 """
 
 from __future__ import annotations
