@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.landmark_proposer import propose_landmarks
-
 from pipeline.landmarks import LANDMARKS
 from pipeline.session_format import Session, SessionWriter, ViewRecord, read_session, write_atomic
 from station.errors import StationError
