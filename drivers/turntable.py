@@ -45,6 +45,7 @@ from drivers.serial_link import DEFAULT_BAUDRATE, SerialLink
 MIN_POLL_INTERVAL_S = 0.2  # GRBL's advice: status reports at no more than 5 Hz
 OK_TIMEOUT_S = 1.0  # GRBL answers a line within milliseconds; longer means the ok was lost
 BANNER_RESEND_S = 2.5  # resend the reset if no banner: bytes sent while the board boots are lost
+BANNER_QUIET_S = 0.1  # line quiet this long after the banner: no second reset pending
 START_GRACE_S = 1.0  # a planned move that has not started by then has stalled
 _REQUIRED_SETTINGS = (10, 20, 21, 22, 100, 110, 120, 130)
 
@@ -349,11 +350,21 @@ class Turntable:
                         self.version = msg.version
                         self._critical = False
                         self._last_poll = 0.0
-                        return alarm
+                        return self._drain_after_banner(alarm)
                 if time.monotonic() >= end:
                     raise DeviceTimeout(
                         f"no GRBL banner from {self._link.url} within {timeout:.1f} s after a reset: check that "
                         f"the board runs GRBL 1.1 and the port/baud rate ({self._link.baudrate})")
+
+    def _drain_after_banner(self, alarm: int | None) -> int | None:
+        """Read on until the line is quiet: a resent reset (or an Arduino's auto-reset on open) can
+        bring a second banner, which must not be mistaken later for an unexpected restart."""
+        while (msg := self._read(time.monotonic() + BANNER_QUIET_S)) is not None:
+            if isinstance(msg, grbl.AlarmMessage):
+                alarm = msg.code
+            elif isinstance(msg, grbl.Banner):
+                self.version = msg.version
+        return alarm
 
     def _connect(self, timeout: float) -> None:
         alarm = self._reset_and_wait_banner(timeout)
