@@ -92,6 +92,19 @@ def pixel_rays(uv: F64, K: Intrinsics) -> F64:
     return np.stack([xn, yn, np.ones_like(xn)], axis=-1)
 
 
+def vertex_normals(vertices: NDArray[np.floating], faces: NDArray[np.integer]) -> F64:
+    """Area-weighted unit vertex normals (N, 3) of a triangle mesh (outward for CCW faces)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.repeat(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), 3, axis=0)
+    idx = f.ravel()
+    # bincount accumulates ~20× faster than np.add.at
+    n = np.stack([np.bincount(idx, weights=fn[:, k], minlength=len(v)) for k in range(3)], axis=1)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    out: F64 = n / np.where(length > 0, length, 1.0)
+    return out
+
+
 def rot_y(theta_deg: float) -> F64:
     """R_y(θ): right-handed rotation about +Y by θ degrees (3×3)."""
     t = np.radians(theta_deg)

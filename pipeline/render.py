@@ -31,6 +31,7 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline import geometry
 from pipeline.geometry import Intrinsics
 
 F32 = NDArray[np.float32]
@@ -214,15 +215,8 @@ class GpuMesh:
 
 
 def vertex_normals(vertices: NDArray[np.floating], faces: NDArray[np.integer]) -> F32:
-    """Area-weighted unit vertex normals (N, 3) of a triangle mesh (outward for CCW faces)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = np.repeat(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), 3, axis=0)
-    idx = f.ravel()
-    # bincount accumulates ~20× faster than np.add.at
-    n = np.stack([np.bincount(idx, weights=fn[:, k], minlength=len(v)) for k in range(3)], axis=1)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return (n / np.where(length > 0, length, 1.0)).astype(np.float32)
+    """pipeline.geometry.vertex_normals as float32, the form the GPU takes."""
+    return geometry.vertex_normals(vertices, faces).astype(np.float32)
 
 
 def projection_rows(K: Intrinsics, width: int, height: int, near_mm: float, far_mm: float) -> F32:

@@ -23,7 +23,8 @@ def _tool(name: str) -> str:
 
 @pytest.mark.slow
 def test_ruff() -> None:
-    r = subprocess.run([_tool("ruff"), "check", "--no-cache", *PACKAGES, "tests"], cwd=ROOT, capture_output=True, text=True)
+    r = subprocess.run([_tool("ruff"), "check", "--no-cache", *PACKAGES, "tests"], cwd=ROOT,
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
 
 

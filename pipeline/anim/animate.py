@@ -26,13 +26,14 @@ from pipeline.anim.embed import Embedding, bind, deform
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face, FaceConfig, build_face
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS, controls_from_aus, parse_timeline
-from pipeline.anim.gltf import build_glb, write_atomic
+from pipeline.anim.gltf import build_glb
 from pipeline.anim.simulate import FRAME_S, run_timeline, run_to_equilibrium
 from pipeline.anim.skin import weld_vertices
 from pipeline.face_model import FaceModel, load_face_model
-from pipeline.geometry import Intrinsics, homogeneous, rot_y
+from pipeline.geometry import Intrinsics, homogeneous, rot_y, vertex_normals
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.reduce import ReduceConfig, reduce_mesh
+from pipeline.session_format import write_atomic
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -98,7 +99,7 @@ def render_views(model: FaceModel, positions: Sequence[F64], yaws: Sequence[floa
         mesh = r.upload_mesh(positions[0], model.faces, uv=uv, texture=model.texture)
         cams = [_camera(model, y) for y in yaws]
         for pos in positions:
-            r.update_vertices(mesh, pos, _vertex_normals(pos, model.faces))
+            r.update_vertices(mesh, pos, vertex_normals(pos, model.faces))
             row = []
             for K, T in cams:
                 res = r.draw(mesh, K, T_cam_from_mesh=T, lighting=Lighting(), outputs=("color",),
@@ -110,14 +111,6 @@ def render_views(model: FaceModel, positions: Sequence[F64], yaws: Sequence[floa
     finally:
         r.release()
     return out
-
-
-def _vertex_normals(v: F64, f: NDArray[np.int64]) -> F64:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def _png(path: Path, rgb: NDArray[np.uint8]) -> None:

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from pipeline.geometry import vertex_normals
 from pipeline.recon.metrics import closest_on_triangles
 
 F64 = NDArray[np.float64]
@@ -41,16 +42,6 @@ class Embedding:
     bary: F64
     offset: F64
     residual: F64
-
-
-def vertex_normals(v: F64, f: I64) -> F64:
-    """Area-weighted unit vertex normals (V, 3) of the triangle mesh (v (V, 3) mm, f (M, 3))."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    out: F64 = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return out
 
 
 def _triangle_frames(a: F64, b: F64, c: F64) -> F64:

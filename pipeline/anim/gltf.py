@@ -9,11 +9,8 @@ simulated deformation exactly.
 from __future__ import annotations
 
 import json
-import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -21,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.anim.errors import AnimationError
+from pipeline.geometry import vertex_normals
 
 F64 = NDArray[np.float64]
 GLB_MAGIC = 0x46546C67
@@ -62,15 +60,6 @@ class _Builder:
         return len(self.accessors) - 1
 
 
-def _normals(v: F64, f: NDArray[np.int64]) -> NDArray[np.float32]:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return (n / np.where(ln > 0, ln, 1.0)).astype(np.float32)
-
-
 def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray[np.uint8],
               targets: dict[str, F64], timeline: tuple[F64, list[F64]] | None = None) -> bytes:
     """GLB bytes. ``vertices`` (N, 3) mm model frame; ``uv`` (N, 2) OBJ convention (v up);
@@ -80,7 +69,7 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
         raise AnimationError("cannot write a glTF of an empty mesh")
     b = _Builder()
     attrs = {"POSITION": b.accessor(v, "VEC3", target=ARRAY_BUFFER, bounds=True),
-             "NORMAL": b.accessor(_normals(np.asarray(vertices, float), faces), "VEC3", target=ARRAY_BUFFER),
+             "NORMAL": b.accessor(vertex_normals(vertices, faces).astype(np.float32), "VEC3", target=ARRAY_BUFFER),
              "TEXCOORD_0": b.accessor(np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1).astype(np.float32), "VEC2",
                                       target=ARRAY_BUFFER)}
     idx = b.accessor(np.asarray(faces, dtype=np.uint32).reshape(-1), "SCALAR", target=ELEMENT_ARRAY_BUFFER)
@@ -163,16 +152,3 @@ def accessor_array(doc: dict[str, Any], binchunk: bytes, i: int) -> NDArray[Any]
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     arr = np.frombuffer(binchunk, dtype=dt, count=acc["count"] * ncomp, offset=start)
     return arr.reshape(acc["count"], ncomp)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write bytes to ``path`` through a temporary file and rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
