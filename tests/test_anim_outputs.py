@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.anim.animate import animate_model
-from pipeline.anim.gltf import accessor_array, read_glb
+from pipeline.gltf import accessor_array, read_glb
 from station.cli import main
 from tests.test_anim_fixtures import save_test_model
 

@@ -16,8 +16,8 @@ import pytest
 
 from pipeline.anim.animate import prepare_simulation
 from pipeline.anim.embed import deform
-from pipeline.anim.gltf import accessor_array, read_glb
 from pipeline.face_model import FaceModel, load_face_model
+from pipeline.gltf import accessor_array, read_glb
 from pipeline.recon.run import reconstruct
 from pipeline.session_format import read_session
 from simulator.sessions import write_simulated_session

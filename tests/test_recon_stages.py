@@ -11,11 +11,11 @@ import pytest
 
 from pipeline.face_model import FaceModel
 from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
+from pipeline.gltf import build_glb
 from pipeline.recon import cache
 from pipeline.recon.edit import boundary_components, close_small_loops, fair_fill
 from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
-from pipeline.recon.outputs import glb_bytes
 from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, reduce_mesh, reduction_error
 from pipeline.recon.register import kabsch, powell_landmarks, rotation_angle_deg
@@ -165,7 +165,7 @@ def test_config_errors_name_the_parameter() -> None:
 def test_glb_is_valid_binary_gltf() -> None:
     v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     m = FaceModel(v, np.array([[0, 1, 2]]), np.array([[0.0, 0], [1, 0], [0, 1]]), np.zeros((4, 4, 3), np.uint8))
-    data = glb_bytes(m)
+    data = build_glb(m.vertices, m.faces, m.uv, m.texture, {})
     magic, version, total = struct.unpack("<III", data[:12])
     assert magic == 0x46546C67 and version == 2 and total == len(data)
     n, kind = struct.unpack("<II", data[12:20])

@@ -26,11 +26,11 @@ from pipeline.anim.embed import Embedding, bind, deform
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face, FaceConfig, build_face
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS, controls_from_aus, parse_timeline
-from pipeline.anim.gltf import build_glb
 from pipeline.anim.simulate import FRAME_S, run_timeline, run_to_equilibrium
 from pipeline.anim.skin import weld_vertices
 from pipeline.face_model import FaceModel, load_face_model
 from pipeline.geometry import Intrinsics, homogeneous, rot_y, vertex_normals
+from pipeline.gltf import build_glb
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.reduce import ReduceConfig, reduce_mesh
 from pipeline.session_format import write_atomic

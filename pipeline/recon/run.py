@@ -22,12 +22,13 @@ from numpy.typing import NDArray
 from pipeline.errors import PipelineError, SessionFormatError
 from pipeline.face_model import FaceModel, save_face_model
 from pipeline.geometry import Intrinsics, T_scanner_from_model, invert
+from pipeline.gltf import build_glb
 from pipeline.recon.cache import StageCache, hash_array
 from pipeline.recon.edit import EditConfig, EditResult, boundary_components, close_small_loops, edit_grid
 from pipeline.recon.errors import LandmarkError, ReconstructionError, ViewDataError
 from pipeline.recon.lift import LiftConfig, lift_landmarks
 from pipeline.recon.merge import MergeConfig, MergeResult, grid_mesh, merge_views
-from pipeline.recon.outputs import glb_bytes, ply_bytes
+from pipeline.recon.outputs import ply_bytes
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
 from pipeline.recon.register import Registration, RegistrationConfig, register
@@ -291,7 +292,7 @@ def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Int
         m = result.model
         save_face_model(tmp, m)
         (tmp / "face.ply").write_bytes(ply_bytes(m.vertices, m.faces))
-        (tmp / "face.glb").write_bytes(glb_bytes(m))
+        (tmp / "face.glb").write_bytes(build_glb(m.vertices, m.faces, m.uv, m.texture, {}))
         if cfg.report_images:
             t0 = time.perf_counter()
             light = Lighting(ambient=cfg.texture.ambient, lights=cfg.texture.lights) if cfg.texture.delight else None

@@ -1,4 +1,5 @@
-"""Binary glTF 2.0 (.glb) writer: textured face, one morph target per expression, timeline animation.
+"""Binary glTF 2.0 (.glb) writer and reader: the textured face of reconstruction (no targets) and of
+animation (one morph target per expression, timeline animation).
 
 The model frame is used as-is (Y up, face along +Z); the root node scales millimetres to metres by
 0.001 (docs/frames.md). Timelines are stored as one morph target per sampled frame and a weights
@@ -17,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.anim.errors import AnimationError
+from pipeline.errors import PipelineError
 from pipeline.geometry import vertex_normals
 
 F64 = NDArray[np.float64]
@@ -66,7 +67,7 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
     ``targets`` name -> deformed positions (N, 3); ``timeline`` (times s, positions per frame)."""
     v = np.asarray(vertices, dtype=np.float32)
     if not len(v) or not len(faces):
-        raise AnimationError("cannot write a glTF of an empty mesh")
+        raise PipelineError("cannot write a glTF of an empty mesh")
     b = _Builder()
     attrs = {"POSITION": b.accessor(v, "VEC3", target=ARRAY_BUFFER, bounds=True),
              "NORMAL": b.accessor(vertex_normals(vertices, faces).astype(np.float32), "VEC3", target=ARRAY_BUFFER),
@@ -84,7 +85,7 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
                                              bounds=True)})
     ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(texture), cv2.COLOR_RGB2BGR))
     if not ok:
-        raise AnimationError("could not encode the face texture as PNG")
+        raise PipelineError("could not encode the face texture as PNG")
     img_view = b.view(png.tobytes())
     prim: dict[str, Any] = {"attributes": attrs, "indices": idx, "material": 0, "mode": 4}
     mesh: dict[str, Any] = {"name": "face", "primitives": [prim]}
@@ -94,7 +95,7 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
         mesh["weights"] = [0.0] * len(morph)
         mesh["extras"] = {"targetNames": all_names}
     doc: dict[str, Any] = {
-        "asset": {"version": "2.0", "generator": "facescan-station pipeline.anim"},
+        "asset": {"version": "2.0", "generator": "facescan-station"},
         "scene": 0, "scenes": [{"nodes": [0]}],
         "nodes": [{"name": "face (mm)", "mesh": 0, "scale": [0.001, 0.001, 0.001]}],
         "meshes": [mesh],
@@ -126,20 +127,20 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
 
 
 def read_glb(data: bytes) -> tuple[dict[str, Any], bytes]:
-    """Split GLB bytes into (JSON document, BIN chunk); raises AnimationError on a malformed file."""
+    """Split GLB bytes into (JSON document, BIN chunk); raises PipelineError on a malformed file."""
     if len(data) < 20:
-        raise AnimationError("not a GLB file: too short")
+        raise PipelineError("not a GLB file: too short")
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != GLB_MAGIC or version != 2 or length != len(data):
-        raise AnimationError("not a glTF 2.0 binary (bad header)")
+        raise PipelineError("not a glTF 2.0 binary (bad header)")
     jl, jt = struct.unpack_from("<II", data, 12)
     if jt != CHUNK_JSON:
-        raise AnimationError("GLB: first chunk is not JSON")
+        raise PipelineError("GLB: first chunk is not JSON")
     doc = json.loads(data[20:20 + jl])
     off = 20 + jl
     bl, bt = struct.unpack_from("<II", data, off)
     if bt != CHUNK_BIN:
-        raise AnimationError("GLB: second chunk is not BIN")
+        raise PipelineError("GLB: second chunk is not BIN")
     return doc, data[off + 8: off + 8 + bl]
 
 
