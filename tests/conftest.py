@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+
 import pytest
 
 
@@ -26,3 +29,17 @@ def hardware_turntable(request: pytest.FixtureRequest) -> str:
     if not port:
         pytest.skip("no --hardware-turntable given")
     return str(port)
+
+
+@pytest.fixture(scope="module")
+def sim_head_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Build each virtual head once per test run (capture subprocesses inherit the variable)."""
+    from station.sim_rig import CACHE_ENV
+
+    old = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(tmp_path_factory.getbasetemp() / "sim-cache")
+    yield
+    if old is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = old

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,18 +17,9 @@ from station.cmd_calibrate import DEFAULT_ANGLES, CalibrationLimits, measure
 from station.cmd_capture import run_capture
 from station.config import StationConfig, load_config
 from station.progress import OperatorUI
-from station.sim_rig import CACHE_ENV, start_rig
+from station.sim_rig import start_rig
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _head_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    old = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = str(tmp_path_factory.getbasetemp() / "sim-cache")
-    yield
-    if old is None:
-        os.environ.pop(CACHE_ENV, None)
-    else:
-        os.environ[CACHE_ENV] = old
+pytestmark = pytest.mark.usefixtures("sim_head_cache")
 
 
 @pytest.mark.slow

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import os
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,20 +19,11 @@ from station.cmd_capture import run_capture
 from station.config import StationConfig
 from station.errors import StationError
 from station.progress import OperatorUI
-from station.sim_rig import CACHE_ENV
 
 FAST = {"time_scale": 50.0}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _head_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    old = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = str(tmp_path_factory.getbasetemp() / "sim-cache")
-    yield
-    if old is None:
-        os.environ.pop(CACHE_ENV, None)
-    else:
-        os.environ[CACHE_ENV] = old
+pytestmark = pytest.mark.usefixtures("sim_head_cache")
 
 
 def _mount(point: Path, options: str) -> None:

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,20 +25,12 @@ from station.capture import CaptureResult, CaptureSession
 from station.config import StationConfig
 from station.errors import StationError
 from station.progress import OperatorUI
-from station.sim_rig import CACHE_ENV, SimRig, start_rig
+from station.sim_rig import SimRig, start_rig
 
 FAST = 50.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _head_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    old = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = str(tmp_path_factory.getbasetemp() / "sim-cache")
-    yield
-    if old is None:
-        os.environ.pop(CACHE_ENV, None)
-    else:
-        os.environ[CACHE_ENV] = old
+pytestmark = pytest.mark.usefixtures("sim_head_cache")
 
 
 def config(**kw: Any) -> StationConfig:

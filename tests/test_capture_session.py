@@ -9,7 +9,6 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -22,22 +21,12 @@ from station.cmd_capture import run_capture
 from station.config import StationConfig
 from station.errors import StationError
 from station.progress import OperatorUI
-from station.sim_rig import CACHE_ENV
 
 FAST = {"time_scale": 50.0}
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _head_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Build each virtual head once per test run (subprocesses inherit the variable)."""
-    old = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = str(tmp_path_factory.getbasetemp() / "sim-cache")
-    yield
-    if old is None:
-        os.environ.pop(CACHE_ENV, None)
-    else:
-        os.environ[CACHE_ENV] = old
+pytestmark = pytest.mark.usefixtures("sim_head_cache")
 
 
 def fast_config(**kw: object) -> StationConfig:
