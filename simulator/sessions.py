@@ -4,7 +4,8 @@
 :class:`simulator.world.SimWorld` and writes a complete session-format-v1 session with
 pipeline.session_format.SessionWriter: range and RGB per view, the simulated operator's landmark
 clicks (source "simulated"), and the ground truth as one attachment of kind "simulator-truth"
-(``truth/simulator-truth.npz``). ``load_truth`` reads that attachment back.
+(``truth/simulator-truth.npz``). ``load_truth`` reads that attachment back, and also the compact
+per-view JSON truth (``truth/<view id>.json``) that ``station capture --simulate`` writes.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
@@ -23,11 +25,12 @@ from numpy.typing import NDArray
 
 from drivers.scanner_protocol import DEFAULT_SETTINGS, RANGE_WINDOW_BEFORE_FOCUS_MM
 from pipeline.errors import SessionFormatError
-from pipeline.geometry import Intrinsics, apply
+from pipeline.geometry import Intrinsics, apply, homogeneous, invert
+from pipeline.geometry import T_scanner_from_model as scanner_from_model
 from pipeline.session_format import MANIFEST, Session, SessionWriter, ViewCapture, read_session
 from simulator.head import Identity, build_head, sample_identity, symmetric
 from simulator.optics import SCALE_MM, OpticsConfig
-from simulator.world import SimWorld
+from simulator.world import HEAD_IN_MODEL_MM, SimWorld, head_scene_mesh
 
 F64 = NDArray[np.float64]
 
@@ -38,7 +41,10 @@ DEFAULT_VIEWS: tuple[tuple[str, float], ...] = (("right45", 45.0), ("front", 0.0
 
 @dataclass
 class ViewTruth:
-    """Ground truth of one simulated view (transforms 4×4, mm; pixels are RGB px)."""
+    """Ground truth of one simulated view (transforms 4×4, mm; pixels are RGB px).
+
+    spike_mask/missing_reason/true_depth_mm (200×200) are None when the truth came from the compact
+    JSON of ``station capture --simulate``, which does not carry them."""
 
     view_id: str
     table_angle_deg: float
@@ -49,9 +55,9 @@ class ViewTruth:
     landmarks_px: dict[str, tuple[float, float]]
     landmark_visible: dict[str, bool]
     clicked_landmarks_px: dict[str, tuple[float, float]]
-    spike_mask: NDArray[np.bool_]
-    missing_reason: NDArray[np.uint8]
-    true_depth_mm: NDArray[np.float32]
+    spike_mask: NDArray[np.bool_] | None
+    missing_reason: NDArray[np.uint8] | None
+    true_depth_mm: NDArray[np.float32] | None
 
 
 @dataclass
@@ -183,13 +189,24 @@ def _encode_truth(t: SessionTruth) -> bytes:
     return buf.getvalue()
 
 
-def load_truth(session: Session | Path | str) -> SessionTruth:
-    """Read the ground truth of a simulated session (raises SessionFormatError if it has none)."""
+def load_truth(session: Session | Path | str, seed: int | None = None) -> SessionTruth:
+    """Read the ground truth of a simulated session (raises SessionFormatError if it has none).
+
+    Two forms are read: the one ``.npz`` of :func:`write_simulated_session`, and the per-view
+    ``.json`` files of ``station capture --simulate`` (see :func:`_truth_from_capture_json`; their
+    subject is rebuilt from ``seed``, by default the seed named by the simulator's calibration).
+    """
     s = session if isinstance(session, Session) else read_session(session)
     files = s.attachments(TRUTH_KIND)
     if not files:
         raise SessionFormatError("this session has no simulator-truth attachment; it was not written by the simulator")
-    with np.load(s.path(files[0]), allow_pickle=False) as z:
+    if all(f.endswith(".json") for f in files):
+        return _truth_from_capture_json(s, files, seed)
+    npz = [f for f in files if f.endswith(".npz")]
+    if not npz:
+        raise SessionFormatError(f"simulator-truth attachments {', '.join(files)} are neither .npz nor .json; "
+                                 "re-run the simulated capture")
+    with np.load(s.path(npz[0]), allow_pickle=False) as z:
         meta = json.loads(bytes(z["meta_json"]).decode())
         names = meta["landmark_names"]
         views: dict[str, ViewTruth] = {}
@@ -208,3 +225,61 @@ def load_truth(session: Session | Path | str) -> SessionTruth:
         return SessionTruth(seed=int(meta["seed"]), identity=meta["identity"], vertices_head=z["vertices_head"],
                             faces=z["faces"], uv=z["uv"], albedo=z["albedo"], T_model_from_head=z["T_model_from_head"],
                             landmarks_head={n: lm[i] for i, n in enumerate(names)}, views=views)
+
+
+def _truth_from_capture_json(s: Session, files: list[str], seed: int | None) -> SessionTruth:
+    """Truth of a ``station capture --simulate`` session: one JSON per attempt (table angle, true
+    pose T_scanner_from_head, landmark projections and clicks, subject name), for the accepted views.
+
+    The JSON holds no surface, so the subject is rebuilt from its seed (``seed``, else the one in the
+    simulator calibration id ``sim-<seed>-true``) and must have the recorded subject name. The
+    session's calibration must be the simulator's true one (source "simulator"): it gives each
+    view's K_range and T_scanner_from_model; T_model_from_head = inv(T_scanner_from_model) @
+    T_scanner_from_head is then the actual placement incl. any head motion."""
+    cal = s.calibration
+    if cal.source != "simulator":
+        raise SessionFormatError(f"the JSON simulator truth needs the simulator's own calibration, but this session "
+                                 f"stores calibration {cal.id!r} (source {cal.source!r}); capture it without "
+                                 "a calibration file")
+    if seed is None:
+        m = re.fullmatch(r"sim-(\d+)-true", cal.id)
+        if m is None:
+            raise SessionFormatError(f"calibration id {cal.id!r} names no simulator seed; pass seed= to load_truth")
+        seed = int(m.group(1))
+    by_id = {Path(f).stem: f for f in files}
+    docs: dict[str, dict[str, Any]] = {}
+    for v in s.accepted_views():
+        if v.id not in by_id:
+            raise SessionFormatError(f"view {v.id}: no simulator-truth attachment truth/{v.id}.json; "
+                                     "the session was not captured by the simulator")
+        try:
+            docs[v.id] = json.loads(s.path(by_id[v.id]).read_text(encoding="utf-8"))
+            np.asarray(docs[v.id]["T_scanner_from_head"], np.float64).reshape(4, 4)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SessionFormatError(f"view {v.id}: simulator truth {by_id[v.id]} is unreadable ({exc}); "
+                                     "re-run the simulated capture") from exc
+    identity = sample_identity(seed)
+    head = build_head(identity)
+    name = head_scene_mesh(head).name
+    for vid, d in docs.items():
+        if d.get("subject") != name:
+            raise SessionFormatError(f"view {vid}: the truth's subject is {d.get('subject')!r} but seed {seed} "
+                                     f"gives {name!r}; pass the seed the session was captured with")
+    K = cal.range_intrinsics
+    axis_p, axis_d = np.asarray(cal.axis_point_mm, np.float64), np.asarray(cal.axis_direction, np.float64)
+    views: dict[str, ViewTruth] = {}
+    for vid, d in docs.items():
+        angle = float(d["table_angle_deg"])
+        T_sh = np.asarray(d["T_scanner_from_head"], np.float64).reshape(4, 4)
+        T_sm = scanner_from_model(angle, axis_p, axis_d)
+        views[vid] = ViewTruth(
+            view_id=vid, table_angle_deg=angle, K_range=K, T_scanner_from_head=T_sh, T_scanner_from_model=T_sm,
+            T_model_from_head=invert(T_sm) @ T_sh,
+            landmarks_px={k: (float(p[0]), float(p[1])) for k, p in d["landmarks_px"].items()},
+            landmark_visible={k: bool(b) for k, b in d["landmark_visible"].items()},
+            clicked_landmarks_px={k: (float(p[0]), float(p[1])) for k, p in d["clicked_landmarks_px"].items()},
+            spike_mask=None, missing_reason=None, true_depth_mm=None)
+    return SessionTruth(seed=seed, identity=dataclasses.asdict(identity), vertices_head=head.vertices,
+                        faces=head.faces, uv=head.uv, albedo=head.albedo,
+                        T_model_from_head=homogeneous(np.eye(3), np.asarray(HEAD_IN_MODEL_MM, np.float64)),
+                        landmarks_head=dict(head.landmarks), views=views)

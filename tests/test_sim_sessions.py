@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
 from pathlib import Path
 
 import cv2
@@ -13,6 +16,10 @@ from pipeline.geometry import apply, project_points
 from pipeline.session_format import SessionWriter, read_session
 from simulator.gallery import colorize_range, write_gallery
 from simulator.sessions import TRUTH_KIND, SessionTruth, load_truth, write_simulated_session
+from simulator.world import HEAD_IN_MODEL_MM
+from station.cmd_capture import run_capture
+from station.config import StationConfig
+from station.progress import OperatorUI
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +45,7 @@ def test_session_is_complete_and_valid(session: tuple[Path, SessionTruth]) -> No
         assert len(v.landmarks) >= 15
         r = s.load_range_mm(v)
         vt = truth.views[v.id]
+        assert vt.true_depth_mm is not None and vt.missing_reason is not None and vt.spike_mask is not None
         ok = np.isfinite(r)
         assert 0.1 < ok.mean() < 0.6
         assert np.array_equal(ok, np.isfinite(vt.true_depth_mm) & (vt.missing_reason == 0))
@@ -61,6 +69,7 @@ def test_truth_round_trips(session: tuple[Path, SessionTruth]) -> None:
     for vid, v in truth.views.items():
         lv = loaded.views[vid]
         assert np.array_equal(lv.T_scanner_from_head, v.T_scanner_from_head)
+        assert lv.spike_mask is not None and v.spike_mask is not None
         assert np.array_equal(lv.spike_mask, v.spike_mask)
         assert lv.K_range == v.K_range
         assert lv.clicked_landmarks_px == v.clicked_landmarks_px
@@ -80,6 +89,41 @@ def test_existing_session_is_not_overwritten_and_truthless_session_is_refused(
         pass
     with pytest.raises(SessionFormatError, match="simulator-truth"):
         load_truth(plain)
+
+
+@pytest.mark.usefixtures("sim_head_cache")
+def test_load_truth_reads_the_json_truth_of_station_capture_simulate(tmp_path: Path) -> None:
+    """``station capture --simulate`` writes one compact JSON truth per attempt; load_truth rebuilds the
+    subject from the seed in the simulator calibration, and its landmarks project onto the recorded
+    true landmark pixels through each view's true pose."""
+    cfg = dataclasses.replace(StationConfig(settle_s=0.0, scanner_timeout_s=5.0),
+                              views=StationConfig().views[1:])  # front and left45: two views keep it quick
+    out = tmp_path / "cap"
+    res = run_capture(cfg, out, simulate=True, sim_options={"seed": 4, "time_scale": 50.0},
+                      ui=OperatorUI(interactive=False, out=io.StringIO()))
+    assert res.complete
+    s = read_session(out)
+    files = s.attachments(TRUTH_KIND)
+    assert files and all(f.endswith(".json") for f in files)
+    truth = load_truth(out)
+    assert truth.seed == 4
+    assert sorted(truth.views) == sorted(v.id for v in s.accepted_views())
+    for v in s.accepted_views():
+        vt = truth.views[v.id]
+        doc = json.loads(s.path(f"truth/{v.id}.json").read_text())
+        assert np.array_equal(vt.T_scanner_from_head, np.array(doc["T_scanner_from_head"]))
+        assert vt.table_angle_deg == pytest.approx(v.measured_angle_deg, abs=0.05)
+        assert vt.spike_mask is None and vt.true_depth_mm is None  # not in the compact JSON
+        # the rebuilt subject is the captured one: its 3-D landmarks land on the true projections
+        names = sorted(vt.landmarks_px)
+        P = apply(vt.T_scanner_from_head, np.array([truth.landmarks_head[n] for n in names]))
+        assert np.allclose(project_points(P, vt.K_range.rgb()), [vt.landmarks_px[n] for n in names], atol=1e-3)
+        # the placement on the table: the nominal one (no motion between views was asked for)
+        assert np.allclose(vt.T_model_from_head[:3, 3], HEAD_IN_MODEL_MM, atol=1e-6)
+        assert set(v.landmarks) == set(vt.clicked_landmarks_px)
+    assert truth.vertices_head.shape[1] == 3 and len(truth.faces) > 1000
+    with pytest.raises(SessionFormatError, match="seed 5 gives"):
+        load_truth(out, seed=5)
 
 
 def test_gallery_writes_range_and_rgb_previews(tmp_path: Path) -> None:

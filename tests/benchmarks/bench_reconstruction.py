@@ -88,6 +88,7 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     caught: list[np.ndarray] = []
     for vid, vt in truth.views.items():
         name = vid.rsplit("-", 1)[0]
+        assert vt.spike_mask is not None, "the spike figures need the simulator's full (.npz) truth"
         removed = result.spike_masks[name]
         gone = removed | result.spike_excluded[name]
         rng = s.load_range_mm(s.view(vid))
