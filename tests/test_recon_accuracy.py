@@ -57,8 +57,6 @@ def test_merged_surface_against_truth(run: tuple[Path, SessionTruth, ReconResult
     assert abs(m["bias_mm"]) < 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="p99 is 0.32-0.37 mm at lip and nostril rims (target 0.3 mm); "
-                                       "docs/reconstruction.md")
 def test_merged_surface_p99(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     assert run[3]["merged_face"]["p99_mm"] <= 0.3
 
@@ -112,7 +110,7 @@ def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) 
 def test_reduction_hausdorff(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     red = run[3]["reduction"]
     assert red["face_hausdorff_mm"] <= 0.2
-    assert red["hausdorff_mm"] <= 0.2  # whole mesh; 0.22 mm on subject 2 (bench), docs/reconstruction.md
+    assert red["hausdorff_mm"] <= 0.2  # whole mesh (the repair holds 0.1 mm)
 
 
 def test_texture(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

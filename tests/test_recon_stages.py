@@ -17,7 +17,7 @@ from pipeline.recon.edit import boundary_components, close_small_loops, fair_fil
 from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
-from pipeline.recon.reduce import ReduceConfig, reduce_mesh, reduction_error
+from pipeline.recon.reduce import ReduceConfig, exact_distances, reduce_mesh, reduction_error
 from pipeline.recon.register import kabsch, powell_landmarks, rotation_angle_deg
 from pipeline.recon.run import ConfigError, config_from_dict
 from pipeline.recon.spikes import SpikeConfig, remove_spikes
@@ -134,6 +134,52 @@ def test_reduction_keeps_shape_and_border() -> None:
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     rc = np.linalg.norm(tri.mean(1)[:, :2], axis=1)
     assert area[rc < 12].mean() < 0.5 * area[(rc > 30) & (rc < 45)].mean()
+
+
+def grid_surface(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 1 mm grid (101×101) with heights z (mm) as a triangle mesh."""
+    y, x = np.mgrid[-50:51, -50:51].astype(float)
+    idx = np.arange(101 * 101).reshape(101, 101)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    f = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    return np.stack([x.ravel(), y.ravel(), z.ravel()], 1), f
+
+
+def test_reduction_repair_holds_the_hausdorff_bound() -> None:
+    """Fine ripples on a bump: plain quadric decimation leaves places further than 0.1 mm from the
+    full mesh; the repair holds the full triangles there and the whole mesh meets the bound."""
+    y, x = np.mgrid[-50:51, -50:51].astype(float)
+    v, f = grid_surface(5.0 * np.exp(-(x * x + y * y) / 200.0) + 0.15 * np.sin(1.3 * x) * np.cos(0.9 * y))
+    plain = reduce_mesh(v, f, ReduceConfig(max_error_mm=0.0))
+    e0 = reduction_error(v, f, plain.vertices, plain.faces)
+    assert float(e0["hausdorff_mm"]) > 0.12  # type: ignore[arg-type]
+    r = reduce_mesh(v, f, ReduceConfig(max_error_mm=0.1))
+    e = reduction_error(v, f, r.vertices, r.faces)
+    assert float(e["hausdorff_mm"]) <= 0.1  # type: ignore[arg-type]
+    assert abs(r.report["reduction"] - 0.7) < 0.015 and r.report["held_faces"] > 0  # type: ignore[operator]
+    assert float(r.report["max_error_mm"]) <= 0.1  # type: ignore[arg-type]
+    assert e["border_moved_max_mm"] == 0.0
+    # one manifold surface with the input's single border (the held triangles are welded back in)
+    assert len(boundary_components(r.faces, len(r.vertices))) == 1
+    tri = r.vertices[r.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert (n[:, 2] < 0).all()  # no flipped triangle (the grid's normals point to −z)
+
+
+def test_exact_distance_finds_a_large_triangle_with_a_far_centroid() -> None:
+    """Next to many small triangles, the nearest centroids all belong to them; the point lies on a
+    large triangle whose centroid is far away. The exact search finds it (brute force agrees)."""
+    rng = np.random.default_rng(3)
+    big = np.array([[0.0, 0, 0], [60, 0, 0], [0, 60, 0]])
+    small = rng.uniform(-8, -1, (200, 1, 3)) * np.array([1.0, 1.0, 0.0]) + rng.normal(0, 0.3, (200, 3, 3))
+    v = np.concatenate([big, small.reshape(-1, 3)])
+    f = np.arange(len(v)).reshape(-1, 3)
+    pts = np.array([[0.5, 0.5, 0.2], [1.0, 3.0, -0.4], [20.0, 20.0, 1.0]])
+    md = MeshDistance(v, f, k=4)
+    quick = md.distance(pts)
+    d, tri = exact_distances(md, pts, quick)
+    np.testing.assert_allclose(d, [0.2, 0.4, 1.0], atol=1e-9)
+    assert (tri == 0).all() and quick[0] > 1.0  # the quick search alone is far off
 
 
 def test_mesh_distance_exact_on_a_triangle() -> None:

@@ -22,7 +22,7 @@ import numpy as np
 from pipeline.geometry import apply, invert, range_to_points
 from pipeline.recon import evaluate as ev
 from pipeline.recon.metrics import MeshDistance
-from pipeline.recon.reduce import reduction_error
+from pipeline.recon.reduce import mesh_distances, reduction_error
 from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
 from pipeline.render import Lighting, Renderer
 from pipeline.session_format import read_session
@@ -30,7 +30,7 @@ from simulator.optics import OpticsConfig, ScannerOptics, SceneMesh
 from simulator.sessions import SessionTruth, write_simulated_session
 
 FACE_MARGIN_MM = 8.0
-REDUCTION_K = 64
+REDUCTION_EXACT_MM = 0.02  # face-region reduction distances above this are computed exactly
 
 
 def face_region(truth: SessionTruth, vertices_head: np.ndarray) -> np.ndarray:
@@ -112,17 +112,18 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
                          for lo, hi in ((0.0, 0.4), (0.4, 1.0), (1.0, 2.0), (2.0, 5.0))
                          for k in [(off >= lo) & (off < hi)]},
                      "above_4sigma_removed_fraction": float(got[off >= 0.4].mean())}
-    # k = 64 candidate triangles: with 8, distances next to the reduced mesh's large triangles were
-    # overestimated up to 40× (0.46-2.1 mm instead of 0.05-0.22); 64 and 256 give the same figures
-    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces, k=REDUCTION_K)
+    # exact distances for the largest 1 % (a k-nearest-centroid search alone overestimates next to
+    # the reduced mesh's large triangles: up to 40× with k = 8, and still 0.07 instead of 0.002 mm
+    # on a test bump with k = 64)
+    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
     out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
                         "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
                         **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
     # the same inside the face region (the worst vertices overall sit in folds beside the ears)
     rv_h = head_frame(result, truth, result.model.vertices)
-    d_fr = MeshDistance(result.model.vertices, result.model.faces, k=REDUCTION_K).distance(fm.vertices[face])
+    d_fr = mesh_distances(fm.vertices[face], result.model.vertices, result.model.faces, REDUCTION_EXACT_MM)[0]
     rface = face_region(truth, rv_h)
-    d_rf = MeshDistance(fm.vertices, fm.faces, k=REDUCTION_K).distance(result.model.vertices[rface])
+    d_rf = mesh_distances(result.model.vertices[rface], fm.vertices, fm.faces, REDUCTION_EXACT_MM)[0]
     out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
     out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
     out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
