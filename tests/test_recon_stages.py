@@ -51,18 +51,54 @@ def test_range_mesh_does_not_bridge_a_depth_jump() -> None:
     assert m.confidence[55, 55] == 0.0 and m.confidence[55, 49] < m.confidence[55, 40]
 
 
-def test_spikes_removed_on_a_sphere() -> None:
-    rng = np.random.default_rng(3)
+def spiked_sphere(rate: float, seed: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sphere's depth with 0.1 mm noise and spikes as a stripe scanner makes them: 1-4 mm
+    towards the scanner along the ray. Returns (true depth, measured depth, spike mask)."""
+    rng = np.random.default_rng(seed)
     z = sphere_depth()
     zn = z + rng.normal(0, 0.1, z.shape)
-    spikes = (rng.random(z.shape) < 0.01) & np.isfinite(z)
-    zn[spikes] += rng.choice([-1.0, 1.0], spikes.sum()) * rng.uniform(1.5, 6.0, spikes.sum())
+    spikes = (rng.random(z.shape) < rate) & np.isfinite(z)
+    zn[spikes] -= rng.uniform(1.0, 4.0, spikes.sum())
+    return z, zn, spikes
+
+
+def test_spikes_removed_on_a_sphere() -> None:
+    z, zn, spikes = spiked_sphere(0.01)
     r = remove_spikes(range_to_mesh(zn, K, RangeMeshConfig()), RangeMeshConfig(), SpikeConfig())
     good = np.isfinite(z) & ~spikes
     assert ((r.removed | r.excluded) & spikes).sum() / spikes.sum() >= 0.99
     assert (r.removed & good).sum() / good.sum() < 0.01
     fixed = np.isfinite(r.mesh.points[..., 2]) & spikes & r.removed
     assert np.sqrt(np.mean((r.mesh.points[..., 2][fixed] - z[fixed]) ** 2)) < 0.2  # refilled on the surface
+    assert r.refilled + r.deleted == r.removed.sum()
+
+
+def test_spike_test_is_one_sided() -> None:
+    """A sample *behind* its surface is never a spike (a stripe scanner's spikes only come forward),
+    while the same displacement forward is."""
+    z = sphere_depth()
+    zn = z.copy()
+    zn[100, 60] += 2.0
+    zn[100, 140] -= 2.0
+    r = remove_spikes(range_to_mesh(zn, K, RangeMeshConfig()), RangeMeshConfig(), SpikeConfig())
+    assert not r.removed[100, 60] and r.removed[100, 140]
+
+
+def test_spike_runs_and_hole_borders() -> None:
+    """Spikes in runs of adjacent samples (as along an edge) do not hide each other, and a spike on
+    the border of a hole (one-sided neighbourhood) is found from the side that exists."""
+    z = sphere_depth()
+    rng = np.random.default_rng(5)
+    zn = z + rng.normal(0, 0.1, z.shape)
+    zn[80:90, 120:150] = np.nan  # a hole
+    run = np.zeros(z.shape, dtype=bool)
+    run[110, 70:74] = True  # four adjacent spikes along a row
+    run[90, 125:150:4] = True  # spikes on the hole's lower border, one-sided neighbourhoods
+    zn[run] -= 1.5
+    r = remove_spikes(range_to_mesh(zn, K, RangeMeshConfig()), RangeMeshConfig(), SpikeConfig())
+    assert (r.removed | r.excluded)[run].all()
+    good = np.isfinite(zn) & ~run
+    assert (r.removed & good).sum() / good.sum() < 0.005
 
 
 def test_powell_matches_closed_form() -> None:

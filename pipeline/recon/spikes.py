@@ -1,8 +1,23 @@
 """Stage 2: spike (protruding vertex) correction on a view's organized grid.
 
-Each sample is compared with a leave-one-out quadratic surface fitted to its 5×5 neighbourhood
-(neighbours across a depth jump excluded); samples further from it than a robust threshold are
-deleted, and the one-sample holes they leave are closed with the fitted surface.
+A stripe scanner's spikes are samples pulled *towards* the scanner along their own ray (the peak
+detector is pulled off the surface at reflectance and depth edges). On the organized grid that
+is a smaller depth z at a fixed pixel, so each sample is judged by its depth against a robust
+local surface z(u, v) predicted from its neighbours alone, and only in one direction:
+
+- the surface is a leave-one-out quadratic fitted to the 5×5 neighbours that exist (neighbours
+  across a depth jump excluded), so an edge sample with a one-sided neighbourhood is fitted from
+  the side that is there; it is iteratively reweighted (Tukey biweight) so that neighbouring
+  spikes — they come in runs along an edge — get no weight, and refitted with the samples already
+  flagged left out;
+- a sample is a spike when it lies in *front* of that surface by more than
+  max(``min_mm``, ``k_sigma`` · σ), σ being the noise measured from the data at that place: the
+  larger of the view's median fit RMS and the mean inlier RMS of the fits around the sample (it
+  grows with distance, defocus and a weak laser return). A sample behind its surface is never a
+  spike, which halves the false alarms of a two-sided test at the same threshold.
+
+Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
+leave); where the fit is not trusted they are deleted.
 """
 
 from __future__ import annotations
@@ -16,35 +31,55 @@ from scipy import ndimage
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, mesh_from_points
 
 F64 = NDArray[np.float64]
+BoolGrid = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
 class SpikeConfig:
-    """radius_px: half-width of the fitting window; threshold: |residual| > max(min_mm, k_sigma · median local RMS);
-    min_support: neighbours needed to fit (and to refill a deleted sample, else it stays missing)."""
+    """Spike test parameters (mm, range pixels).
+
+    radius_px: half-width of the fitting window; jump_mm: neighbours further than this from the
+    window's median depth are across a depth jump and not used; min_support: inliers needed for
+    a fit (fewer: the sample is judged against its 3×3 median instead and deleted, not refilled);
+    k_sigma, min_mm: a sample is a spike when it is in front of its fit by more than
+    max(min_mm, k_sigma · σ); passes: fits, each later one without the samples flagged so far;
+    irls_iterations: reweighting steps per fit; ridge: penalty on the quadratic terms (in units of
+    one neighbour's weight at 1 px), so that a window whose curvature is undetermined fits a plane.
+    """
 
     radius_px: int = 2
-    min_mm: float = 0.7
-    k_sigma: float = 5.0
     jump_mm: float = 6.0
-    min_support: int = 7
+    min_support: int = 5
+    k_sigma: float = 3.0
+    min_mm: float = 0.4
     passes: int = 2
     irls_iterations: int = 4
-    neighbour_factor: float = 0.0
-    start_scale_mm: float = 1e6
-    low_confidence: float = 0.25
-    low_confidence_factor: float = 1.0
-    min_cos: float = 0.3
-    cos_power: float = 0.5
+    ridge: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.radius_px < 1 or self.passes < 1 or self.irls_iterations < 1:
+            raise ValueError("spikes: radius_px, passes and irls_iterations must be at least 1")
+        if self.k_sigma <= 0 or self.min_mm <= 0 or self.jump_mm <= 0:
+            raise ValueError("spikes: k_sigma, min_mm and jump_mm must be positive")
 
 
 @dataclass
 class SpikeResult:
     mesh: RangeMesh
-    removed: NDArray[np.bool_]  # (H, W) samples judged spikes
+    removed: BoolGrid  # (H, W) samples judged spikes
     refilled: int
     deleted: int
-    excluded: NDArray[np.bool_]  # (H, W) other samples in no triangle of the output (not surface)
+    excluded: BoolGrid  # (H, W) other samples in no triangle of the output (not surface)
+
+
+@dataclass
+class LocalFit:
+    """Per-sample leave-one-out surface (H, W): predicted depth (mm, NaN where not fitted), inlier
+    residual RMS of the neighbours (mm) and inlier count."""
+
+    pred: F64
+    rms: F64
+    support: NDArray[np.int64]
 
 
 def _shift(a: F64, dv: int, du: int, fill: float = np.nan) -> F64:
@@ -76,113 +111,99 @@ def _median_of(Zn: F64) -> F64:
     return np.where(n > 0, med, np.nan)
 
 
-def local_fit(z: F64, usable: NDArray[np.bool_], config: SpikeConfig, sigma_mm: float = 0.15,
-              only: NDArray[np.bool_] | None = None) -> tuple[F64, F64, NDArray[np.int64], F64]:
-    """Robust leave-one-out quadratic prediction of z at every finite sample, the local residual RMS
-    of the inliers, and the inlier count.
+def local_fit(z: F64, usable: BoolGrid, config: SpikeConfig, sigma_mm: float = 0.15,
+              only: BoolGrid | None = None) -> LocalFit:
+    """Robust leave-one-out quadratic prediction of z at the finite samples (``only``: a subset).
 
-    The fit is iteratively reweighted (Tukey biweight, scale ``sigma_mm``) so that neighbouring
-    spikes — they come in clusters along edges — do not pull the surface towards themselves.
+    z: (H, W) depth along the scanner's +Z (mm), NaN missing; usable: samples that may serve as
+    neighbours; sigma_mm: noise σ setting the Tukey scale (4.685 σ).
+    The first step is a plain least-squares fit to the neighbours within ``jump_mm`` of their
+    median; the reweighting then drops neighbouring spikes from it.
     """
     r = config.radius_px
     h, w = z.shape
-    zu = np.where(usable, z, np.nan)
-    pad = np.pad(zu, r, constant_values=np.nan)
+    pad = np.pad(np.where(usable, z, np.nan), r, constant_values=np.nan)
     vv, uu = np.nonzero(np.isfinite(z) if only is None else np.isfinite(z) & only)
     offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)]
-    B = np.array([[1.0, du, dv, du * du, dv * dv, du * dv] for dv, du in offsets])  # (24, 6)
+    B = np.array([[1.0, du, dv, du * du, dv * dv, du * dv] for dv, du in offsets])  # (n, 6)
     BB = (B[:, :, None] * B[:, None, :]).reshape(len(B), 36)
-    Zn = np.stack([pad[vv + r + dv, uu + r + du] for dv, du in offsets], axis=1)  # (N, 24)
+    Zn = np.stack([pad[vv + r + dv, uu + r + du] for dv, du in offsets], axis=1)  # (N, n)
     ref = _median_of(Zn)
     M = np.isfinite(Zn) & (np.abs(Zn - ref[:, None]) < config.jump_mm)
-    Zn0 = np.where(M, Zn, 0.0)
+    Z0 = np.where(M, Zn, 0.0)
     c = 4.685 * max(sigma_mm, 0.03)
-    # start from the median, not a plain least-squares fit a spike cluster could drag
-    W = np.where(M, np.clip(1.0 - ((Zn0 - ref[:, None]) / config.start_scale_mm) ** 2, 0.0, None) ** 2, 0.0)
+    # a one-sided or sparse window leaves the curvature undetermined: a ridge on the quadratic
+    # terms turns that fit into a plane instead of an arbitrary extrapolation
+    reg = np.diag([1e-6, 1e-6, 1e-6, config.ridge, config.ridge, config.ridge])
+    W = M.astype(np.float64)
     coef = np.zeros((len(vv), 6))
+    res = np.zeros_like(Z0)
     for _ in range(config.irls_iterations):
-        ata = (W @ BB).reshape(-1, 6, 6) + np.eye(6) * 1e-6
-        atb = (W * Zn0) @ B
-        coef = np.linalg.solve(ata, atb[..., None])[..., 0]
-        res = np.where(M, Zn0 - coef @ B.T, 0.0)
+        ata = (W @ BB).reshape(-1, 6, 6) + reg
+        coef = np.linalg.solve(ata, ((W * Z0) @ B)[..., None])[..., 0]
+        res = np.where(M, Z0 - coef @ B.T, 0.0)
         W = np.where(M, np.clip(1.0 - (res / c) ** 2, 0.0, None) ** 2, 0.0)
     inl = W > 0.05
     support = inl.sum(1)
-    res = np.where(inl, Zn0 - coef @ B.T, 0.0)
-    rms = np.sqrt((res**2).sum(1) / np.maximum(support - 6, 1))
-    pred_g = np.full((h, w), np.nan)
-    rms_g = np.full((h, w), np.nan)
-    sup_g = np.zeros((h, w), dtype=np.int64)
-    pred_g[vv, uu], rms_g[vv, uu], sup_g[vv, uu] = coef[:, 0], rms, support
-    # nearest-neighbour consistency: the smallest misfit of an 8-neighbour to the sample's own plane
-    near = [k for k, (dv, du) in enumerate(offsets) if abs(dv) <= 1 and abs(du) <= 1]
-    pn = Zn[:, near] - z[vv, uu][:, None] - coef[:, 1:2] * B[near, 1] - coef[:, 2:3] * B[near, 2]
-    nn = np.nanmin(np.where(np.isfinite(pn), np.abs(pn), np.inf), axis=1)
-    nn_g = np.full((h, w), np.inf)
-    nn_g[vv, uu] = nn
-    return pred_g, rms_g, sup_g, nn_g
+    rms = np.sqrt((np.where(inl, res, 0.0) ** 2).sum(1) / np.maximum(support - 6, 1))
+    out = LocalFit(np.full((h, w), np.nan), np.full((h, w), np.nan), np.zeros((h, w), dtype=np.int64))
+    out.pred[vv, uu], out.rms[vv, uu], out.support[vv, uu] = coef[:, 0], rms, support
+    return out
+
+
+def _window_mean(a: F64, size: int) -> F64:
+    """Mean of the finite values of each size×size window (NaN where none)."""
+    ok = np.isfinite(a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return ndimage.uniform_filter(np.where(ok, a, 0.0), size) / ndimage.uniform_filter(ok * 1.0, size)
 
 
 def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig) -> SpikeResult:
     """Stage 2. Returns the corrected mesh and which samples were removed as spikes.
 
-    A sample is a spike when it is further than the threshold from its robust local surface *and*
-    from every one of its 8 neighbours (after the local slope): a real crease (lip slit, eyelid)
-    always has a neighbour along it that agrees, an isolated spike has none.
+    Samples in no triangle of the input mesh (silhouettes, islands of one) are not judged: they
+    are not surface and stay out of the output mesh (``excluded``).
     """
     pts = mesh.points
     z = pts[..., 2]
     valid = np.isfinite(z)
+    in_mesh = mesh.confidence > 0
     flagged = np.zeros_like(valid)
     sigma = 0.15
-    in_mesh = mesh.confidence > 0
-    ray = pts / np.linalg.norm(pts, axis=-1, keepdims=True)
-    cos_inc = np.nan_to_num(np.abs(np.sum(mesh.normals * ray, axis=-1)), nan=1.0)
-    pred, rms, support = z, np.full(z.shape, np.nan), np.zeros(z.shape, dtype=np.int64)
-    nn = np.full(z.shape, np.inf)
+    fit = LocalFit(np.full(z.shape, np.nan), np.full(z.shape, np.nan), np.zeros(z.shape, dtype=np.int64))
+    thr = np.full(z.shape, np.inf)
+    win = 2 * config.radius_px + 1
     for k in range(config.passes):
-        # later passes only revisit samples whose window held a flagged one
-        near = None if k == 0 else ndimage.binary_dilation(flagged, np.ones((2 * config.radius_px + 1,) * 2))
-        p_, r_, s_, n_ = local_fit(z, valid & ~flagged, config, sigma, near)
-        if near is None:
-            pred, rms, support, nn = p_, r_, s_, n_
-        else:
-            pred, rms = np.where(near, p_, pred), np.where(near, r_, rms)
-            support, nn = np.where(near, s_, support), np.where(near, n_, nn)
-        fit_ok = valid & (support >= config.min_support)
-        # a robust view-wide noise level: a local RMS is inflated by a neighbouring spike
-        sigma = float(np.median(rms[fit_ok])) if fit_ok.any() else 0.15
-        # noisier places (grazing, dark) get a proportionally higher threshold: inlier RMS, 5×5 mean
-        ok = np.isfinite(rms)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            local = ndimage.uniform_filter(np.where(ok, rms, 0.0), 5) / ndimage.uniform_filter(ok * 1.0, 5)
-        thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, np.nan_to_num(local, posinf=0.0)))
-        # next to holes and at grazing incidence the quadratic fit itself is least reliable
-        thr = thr * np.where(mesh.confidence < config.low_confidence, config.low_confidence_factor, 1.0)
-        # judged off the surface, not along the ray: a grazing ray's depth error is mostly along it
-        thr = thr / np.maximum(cos_inc, config.min_cos) ** config.cos_power
-        # samples in no triangle (silhouettes, islands of one) are not part of the surface: not judged
-        flagged = fit_ok & in_mesh & (np.abs(z - pred) > thr) & (nn > config.neighbour_factor * thr)
-    # too few neighbours for a surface fit (hole borders, silhouettes): judge against the 3×3 median
-    # and delete rather than refill
+        # later passes refit only where the window held a flagged sample
+        near = None if k == 0 else ndimage.binary_dilation(flagged, np.ones((win, win)))
+        f = local_fit(z, valid & ~flagged, config, sigma, near)
+        sel = np.ones_like(valid) if near is None else near
+        fit.pred[sel], fit.rms[sel], fit.support[sel] = f.pred[sel], f.rms[sel], f.support[sel]
+        fit_ok = valid & (fit.support >= config.min_support)
+        # the view's noise level: the median fit RMS (one fit's RMS is inflated by a neighbouring
+        # spike or a crease); noisier places (far, defocused, dark) raise it locally
+        sigma = float(np.median(fit.rms[fit_ok])) if fit_ok.any() else 0.15
+        local = np.clip(np.nan_to_num(_window_mean(fit.rms, win), nan=0.0), 0.0, 1e6)
+        thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, local))
+        # one-sided, along the ray: a spike is always in front of the surface (smaller depth)
+        flagged = fit_ok & in_mesh & (fit.pred - z > thr)
+    # too few neighbours for a surface fit (hole borders, silhouettes): judged in front of the 3×3
+    # median, and deleted rather than refilled
     med = _median3(np.where(valid & ~flagged, z, np.nan))
-    lonely = valid & in_mesh & ~flagged & (support < config.min_support) & (np.abs(z - med) > 2 * config.min_mm)
+    lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
-    refill = flagged & (np.abs(pred - med) <= np.maximum(thr, 2 * config.min_mm))
+    refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
     lonely |= flagged & ~refill
     flagged |= lonely
     new = pts.copy()
     new[lonely] = np.nan
     # a refilled sample moves along its own ray to the fitted depth
     with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(refill, pred / np.where(valid, z, 1.0), 1.0)
+        scale = np.where(refill, fit.pred / np.where(valid, z, 1.0), 1.0)
     new = new * scale[..., None]
-    # local noise σ for inverse-variance weighting downstream; smoothed so one neighbour does not dominate
-    ok = np.isfinite(rms) & ~flagged
-    num = ndimage.uniform_filter(np.where(ok, rms, 0.0), 5)
-    den = ndimage.uniform_filter(ok.astype(np.float64), 5)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        noise = np.where(den > 0, num / den, np.nan)
+    # local noise σ for inverse-variance weighting downstream (smoothed so one neighbour does not
+    # dominate), without the spikes' inflated fits
+    noise = _window_mean(np.where(flagged, np.nan, fit.rms), 5)
     out = mesh_from_points(new, mesh_config, noise)
     return SpikeResult(mesh=out, removed=flagged, refilled=int(refill.sum()), deleted=int(lonely.sum()),
                        excluded=valid & ~flagged & (out.confidence == 0))
