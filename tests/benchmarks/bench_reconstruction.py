@@ -84,6 +84,7 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     # spikes: the stage's removals against the injected ones
     s = read_session(session_root)
     det, inj, good, good_rm = 0, 0, 0, 0
+    offset: list[np.ndarray] = []
     off_surface: list[np.ndarray] = []
     caught: list[np.ndarray] = []
     for vid, vt in truth.views.items():
@@ -97,21 +98,25 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         det += int((vt.spike_mask & present & gone).sum())
         good += int((~vt.spike_mask & present).sum())
         good_rm += int((~vt.spike_mask & present & removed).sum())
-        # how far each spiked sample lies off the true surface (the spike is displaced along its ray;
-        # at grazing incidence most of that displacement stays within the surface's noise band)
         sp = vt.spike_mask & present
+        # the injected offset: the simulator moves a spiked sample's depth 1-4 mm towards the
+        # scanner at a fixed pixel (along its ray); true minus measured depth recovers it up to
+        # the sample's noise (σ ≈ 0.1 mm) and quantisation
+        offset.append((vt.true_depth_mm - rng)[sp])
+        # its distance off the true surface is that offset × cos(incidence): at grazing incidence
+        # a 1 mm spike ends up 0.3 mm off the surface (why bins by that distance had spikes < 1 mm)
         pts = apply(invert(vt.T_scanner_from_head), range_to_points(rng, vt.K_range)[sp])
         off_surface.append(np.abs(ev.signed_offsets(pts, truth.vertices_head, truth.faces)))
         caught.append(gone[sp])
-    off, got = np.concatenate(off_surface), np.concatenate(caught)
+    off, got, perp = np.concatenate(offset), np.concatenate(caught), np.concatenate(off_surface)
     out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),
                      "good_removed_fraction": good_rm / max(good, 1),
-                     "by_distance_off_surface_mm": {
+                     "by_injected_offset_mm": {
                          f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
                                         else None}
-                         for lo, hi in ((0.0, 0.4), (0.4, 1.0), (1.0, 2.0), (2.0, 5.0))
+                         for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
                          for k in [(off >= lo) & (off < hi)]},
-                     "above_4sigma_removed_fraction": float(got[off >= 0.4].mean())}
+                     "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])]}
     # exact distances for the largest 1 % (a k-nearest-centroid search alone overestimates next to
     # the reduced mesh's large triangles: up to 40× with k = 8, and still 0.07 instead of 0.002 mm
     # on a test bump with k = 64)
@@ -424,7 +429,8 @@ def main() -> None:
         "filled_outside_nostrils_rms_mm_max": worst(["filled_patches_outside_nostrils", "rms_mm"]),
         "interior_holes_max": worst(["interior_holes"]),
         "spikes_removed_min": float(min(s["spikes"]["removed_fraction"] for s in subs)),
-        "spikes_above_4sigma_removed_min": float(min(s["spikes"]["above_4sigma_removed_fraction"] for s in subs)),
+        "spikes_offset_1_1.5mm_removed_min": float(min(
+            s["spikes"]["by_injected_offset_mm"]["1.0-1.5"]["removed_fraction"] for s in subs)),
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
