@@ -18,7 +18,7 @@ from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, exact_distances, reduce_mesh, reduction_error
-from pipeline.recon.register import kabsch, powell_landmarks, rotation_angle_deg
+from pipeline.recon.register import click_jacobian, kabsch, powell_landmarks, rotation_angle_deg, rotvec_T
 from pipeline.recon.run import ConfigError, config_from_dict
 from pipeline.recon.spikes import SpikeConfig, remove_spikes
 
@@ -112,6 +112,41 @@ def test_powell_matches_closed_form() -> None:
     assert rotation_angle_deg(M[:3, :3] @ Kb[:3, :3].T) < 1e-3
     assert np.abs(M[:3, 3] - Kb[:3, 3]).max() < 1e-2
     assert rotation_angle_deg(M[:3, :3] @ T[:3, :3].T) < 0.5
+
+
+def test_click_jacobian_runs_along_an_oblique_surface() -> None:
+    """A plane turned 60° about the vertical: a one-pixel click error moves the point 2× further
+    along u than a facing plane would, and never off the plane."""
+    f_rgb = np.array([2 * K.fx, 2 * K.fy])
+    p = np.array([0.0, 0.0, 900.0])
+    J0 = click_jacobian(p, np.array([0.0, 0.0, -1.0]), f_rgb)
+    np.testing.assert_allclose(np.linalg.norm(J0, axis=0), 900.0 / f_rgb, rtol=1e-9)
+    n = np.array([np.sin(np.radians(60.0)), 0.0, -np.cos(np.radians(60.0))])
+    J = click_jacobian(p, n, f_rgb)
+    np.testing.assert_allclose(n @ J, 0.0, atol=1e-12)
+    assert np.linalg.norm(J[:, 0]) == pytest.approx(2.0 * 900.0 / f_rgb[0], rel=1e-9)
+    assert np.linalg.norm(J[:, 1]) == pytest.approx(900.0 / f_rgb[1], rel=1e-9)
+
+
+def test_landmark_prior_and_mahalanobis_weights() -> None:
+    """The Mahalanobis form of Eq. 1: a landmark known only across its normal constrains only that
+    direction; the turntable prior pulls the solution towards the turntable pose (M = I)."""
+    rng = np.random.default_rng(5)
+    src = rng.normal(0, 30, (12, 3))
+    T_true = rotvec_T(np.array([0.0, 0.01, 0.0, 1.0, 0.0, 0.0]), src.mean(0))
+    dst = apply(T_true, src)
+    M, _ = powell_landmarks(src, dst, np.repeat(np.eye(3)[None], len(src), 0))
+    assert rotation_angle_deg(M[:3, :3] @ T_true[:3, :3].T) < 1e-4
+    # a strong prior (σ 0.01°, 0.01 mm) holds the correction at ≈ 0; no prior leaves the landmarks' answer
+    strong = np.array([1 / np.radians(0.01) ** 2] * 3 + [1e4] * 3)
+    Mp, _ = powell_landmarks(src, dst, np.repeat(np.eye(3)[None], len(src), 0), strong)
+    c = src.mean(0)
+    assert rotation_angle_deg(Mp[:3, :3]) < 0.05 and np.linalg.norm(apply(Mp, c[None])[0] - c) < 0.05
+    # residuals weighted (almost) only along z: an x shift of dst changes nothing
+    Wz = np.repeat(np.diag([1e-9, 1e-9, 1.0])[None], len(src), 0)
+    Mz, _ = powell_landmarks(src, dst + np.array([5.0, 0.0, 0.0]), Wz)
+    Mt, _ = powell_landmarks(src, dst, Wz)
+    assert np.allclose(Mz[:3, :3], Mt[:3, :3], atol=1e-3)
 
 
 def test_fair_fill_follows_curvature() -> None:

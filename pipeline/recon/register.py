@@ -30,6 +30,10 @@ class RegistrationConfig:
     """reference: the view held fixed; min_landmarks: common landmarks needed per view;
     landmark_reject_mm: landmarks further than this from the best 3-landmark consensus fit are dropped;
     max_landmark_rms_mm: a landmark fit worse than this means registration did not converge;
+    landmark_weights: "anisotropic" (Mahalanobis: each click uncertain by ``landmark_click_px`` RGB px
+    along the surface, ``landmark_floor_mm`` in every direction), "sensitivity" or "confidence";
+    prior: MAP with the turntable pose as a Gaussian prior, σ from ``head_motion_deg``/``_mm`` of the
+    subject in each view and ``turntable_angle_deg`` (off: the landmarks alone, as the paper);
     icp_*: ICP iterations, stride over the grid, initial and minimum rejection distance,
     max normal disagreement, minimum overlap correspondences per pair, convergence tolerances."""
 
@@ -37,9 +41,15 @@ class RegistrationConfig:
     min_landmarks: int = 3
     collinear_ratio: float = 0.05
     max_landmark_rms_mm: float = 6.0
-    landmark_reject_mm: float = 2.5
+    landmark_reject_mm: float = 6.0
     min_landmark_confidence: float = 0.1
-    landmark_weights: str = "sensitivity"  # 1 / (click sensitivity² in both views); or "confidence"
+    landmark_weights: str = "anisotropic"  # Mahalanobis (click along the surface); "sensitivity"; "confidence"
+    landmark_click_px: float = 1.0
+    landmark_floor_mm: float = 0.3
+    prior: bool = True
+    head_motion_deg: float = 1.5
+    head_motion_mm: float = 2.0
+    turntable_angle_deg: float = 0.05
     landmark_weight_power: float = 0.0  # with "confidence": weight = (confidence product) ** power
     landmark_hole_fit_px: int = 4
     icp: bool = True
@@ -71,6 +81,7 @@ class Registration:
     T_final: dict[str, F64]
     landmarks_model: dict[str, dict[str, F64]]  # per view: name -> model-frame point after registration
     report: dict[str, object] = field(default_factory=dict)
+    T_landmark_alone: dict[str, F64] = field(default_factory=dict)  # landmarks without the turntable prior
 
 
 def rgb_to_range_px(uv_rgb: F64) -> F64:
@@ -120,19 +131,48 @@ def _depth_across_hole(points: F64, uv: F64, radius: int) -> F64 | None:
     return np.array([xn * zc, yn * zc, zc])
 
 
+def _focal_rgb(points: F64) -> F64 | None:
+    """Focal lengths (fx, fy) in RGB px from the grid itself: normalised coordinates x/z step by
+    1/fx per range column (docs/frames.md: the RGB image has twice the resolution)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xn, yn = points[..., 0] / points[..., 2], points[..., 1] / points[..., 2]
+        dx, dy = np.diff(xn, axis=1), np.diff(yn, axis=0)
+    dx, dy = dx[np.isfinite(dx)], dy[np.isfinite(dy)]
+    if not len(dx) or not len(dy):
+        return None
+    return np.array([2.0 / np.median(dx), 2.0 / np.median(dy)])
+
+
+def click_jacobian(p: F64, n: F64, f_rgb: F64) -> F64:
+    """(3, 2) move (mm per RGB px) of the surface point p (scanner frame) when its click moves by one
+    pixel along u and v: the shifted pixel's ray meets the tangent plane (normal n) at p. Along a
+    slope seen obliquely the point runs far; across the normal it does not move at all."""
+    n = n / max(float(np.linalg.norm(n)), 1e-12)
+    d = p / p[2]  # the ray (x_n, y_n, 1)
+    nd = float(n @ d)
+    nd = np.copysign(max(abs(nd), 0.05), nd)  # grazing: cap the stretch at 20×
+    t = p[2]
+    ex, ey = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    return np.stack([t * (ex - d * n[0] / nd) / f_rgb[0], t * (ey - d * n[1] / nd) / f_rgb[1]], axis=1)
+
+
 def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[float, float]],
                  skipped: list[str] | None = None, min_confidence: float = 0.0,
                  confidence: dict[str, float] | None = None, hole_fit_px: int = 0,
-                 sensitivity: dict[str, float] | None = None) -> dict[str, F64]:
+                 sensitivity: dict[str, float] | None = None,
+                 jacobian: dict[str, F64] | None = None) -> dict[str, F64]:
     """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
 
     A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
     range data (a dark eyebrow, a pupil) or where the sample confidence is below ``min_confidence``
     (grazing incidence or next to a hole, where a one-pixel click error moves the point by
-    millimetres) is left out and its name appended to ``skipped``.
+    millimetres) is left out and its name appended to ``skipped``. ``sensitivity`` gets the RMS move
+    (mm) of the point per RGB pixel of click error, ``jacobian`` the (3, 2) move per RGB pixel along u
+    and v (scanner frame; the two tangents of the surface under the click). Hole fits get neither.
     """
     h, w = mesh.points.shape[:2]
     out: dict[str, F64] = {}
+    f_rgb = _focal_rgb(mesh.points) if jacobian is not None else None
     for name, (u, v) in landmarks_rgb.items():
         if not (np.isfinite(u) and np.isfinite(v)) or u < -0.5 or v < -0.5 or u > 2 * w - 0.5 or v > 2 * h - 0.5:
             raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) is outside the "
@@ -152,11 +192,16 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
         out[name] = p[0]
         if confidence is not None:
             confidence[name] = float(c[0, 0])
-        if sensitivity is not None:
+        if sensitivity is not None or jacobian is not None:
             # how far the point moves per RGB pixel of click error (±1 px); large on slopes seen obliquely
             q, okq = sample_grid(mesh.points, uv + np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]]))
             dq = np.linalg.norm(q[okq] - p[0], axis=1)
-            sensitivity[name] = float(np.sqrt(np.mean(dq**2))) if okq.sum() >= 2 else np.inf
+            if sensitivity is not None:
+                sensitivity[name] = float(np.sqrt(np.mean(dq**2))) if okq.sum() >= 2 else np.inf
+        if jacobian is not None:
+            n, okn = sample_grid(mesh.normals, uv)
+            if okn[0] and f_rgb is not None:
+                jacobian[name] = click_jacobian(p[0], n[0], f_rgb)
     return out
 
 
@@ -182,14 +227,22 @@ def rotation_angle_deg(R: F64) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def powell_landmarks(src: F64, dst: F64, w: F64 | None = None) -> tuple[F64, dict[str, float]]:
+def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
+                     prior: F64 | None = None) -> tuple[F64, dict[str, float]]:
     """Minimise Eq. 1, E = Σ wᵢ‖M·uᵢ − u′ᵢ‖², over M (Eq. 2–3) with Powell's conjugate directions
-    (wᵢ = 1 is the paper's form)."""
+    (wᵢ = 1 is the paper's form). ``w`` (N,) scalar weights, or (N, 3, 3) matrices Wᵢ for
+    E = Σ rᵢᵀ Wᵢ rᵢ with rᵢ = M·uᵢ − u′ᵢ (Wᵢ = inverse covariance of rᵢ). ``prior`` (6,): inverse
+    variances of M's rotation vector (rad⁻², about the landmarks' centroid) and translation (mm⁻²),
+    adding Σ priorⱼ xⱼ² (a Gaussian prior centred on M = I, i.e. on the turntable pose)."""
     centre = src.mean(0)
     wt = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    # (N,) scalar weights, or (N, 3, 3) inverse covariances (Mahalanobis form of Eq. 1)
+    W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
+    pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
 
     def energy(x: F64) -> float:
-        return float(np.sum(wt[:, None] * (apply(rotvec_T(x, centre), src) - dst) ** 2))
+        r = apply(rotvec_T(x, centre), src) - dst
+        return float(np.einsum("ni,nij,nj->", r, W, r) + pr @ (x * x))
 
     res = minimize(energy, np.zeros(6), method="Powell", options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
     # Powell's line searches stop at the tolerance; a second start from its answer polishes it
@@ -197,6 +250,17 @@ def powell_landmarks(src: F64, dst: F64, w: F64 | None = None) -> tuple[F64, dic
     T = rotvec_T(res2.x, centre)
     return T, {"energy_mm2": float(res2.fun), "evaluations": int(res.nfev + res2.nfev),
                "converged": bool(res.success and res2.success)}
+
+
+def turntable_prior(config: RegistrationConfig) -> F64:
+    """Inverse variances (6,) of the correction from the turntable pose of a view to its true pose,
+    relative to the reference view: both views' head motion (``head_motion_deg``/``_mm`` σ each)
+    plus the turntable's angle error; zeros (no prior) when ``prior`` is off."""
+    if not config.prior:
+        return np.zeros(6)
+    var_rot = 2.0 * np.radians(config.head_motion_deg) ** 2 + np.radians(config.turntable_angle_deg) ** 2
+    var_tr = 2.0 * config.head_motion_mm ** 2
+    return np.array([1.0 / var_rot] * 3 + [1.0 / var_tr] * 3)
 
 
 def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDArray[np.bool_]:
@@ -227,9 +291,12 @@ def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
 
 
 def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationConfig,
-                    inliers: NDArray[np.bool_] | None = None) -> tuple[F64, dict[str, float], F64, F64, F64]:
+                    inliers: NDArray[np.bool_] | None = None,
+                    prior_on: bool = True) -> tuple[F64, dict[str, float], F64, F64, F64]:
     """Eq. 1–3 on corresponding model-frame landmarks src → dst (N, 3) mm: the landmarks outside the
-    best 3-landmark consensus are dropped (unless ``inliers`` is given), then Powell's minimum.
+    best 3-landmark consensus are dropped (unless ``inliers`` is given), then Powell's minimum;
+    with ``prior_on`` and ``config.prior`` the turntable prior joins the energy (MAP), else the
+    landmarks alone decide.
 
     Returns (M 4×4, Powell info, the kept src, dst and their weights)."""
     # a landmark on a steep slope seen obliquely lands far off: keep the largest consensus set
@@ -237,25 +304,50 @@ def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationCon
         else inliers
     # weight: how reliably each landmark's 3-D point follows from its click in both views;
     # one pixel of click error moves a point further on a slope seen obliquely
-    sens = config.landmark_weights == "sensitivity"
-    w = confidence[keep] if sens else confidence[keep] ** config.landmark_weight_power
-    M, info = powell_landmarks(src[keep], dst[keep], w)
-    return M, info, src[keep], dst[keep], w
+    # ("anisotropic": (N, 3, 3) inverse covariances; "sensitivity": inverse variances)
+    direct = config.landmark_weights in ("anisotropic", "sensitivity")
+    w = confidence[keep] if direct else confidence[keep] ** config.landmark_weight_power
+    W = w[:, None, None] * np.eye(3) if w.ndim == 1 else w
+    s, d = src[keep], dst[keep]
+    prior = turntable_prior(config) if prior_on else np.zeros(6)
+    M, info = powell_landmarks(s, d, W, prior)
+    return M, info, s, d, w
+
+
+def landmark_covariance(jac: F64 | None, T_model_from_scanner: F64, config: RegistrationConfig) -> F64:
+    """Model-frame covariance (3×3, mm²) of one view's 3-D landmark: a click error of
+    ``landmark_click_px`` (RGB px, isotropic) moves the point along the surface by J·δ, so the
+    covariance is σ² J Jᵀ (flat across the surface normal), plus ``landmark_floor_mm``² isotropic
+    (range noise, curvature, the operator's anatomical uncertainty). Without J (a hole fit) the
+    point is taken as uncertain as 3 mm per pixel in every direction."""
+    s2 = config.landmark_click_px ** 2
+    floor2 = config.landmark_floor_mm ** 2
+    if jac is None:
+        return (s2 * 9.0 + floor2) * np.eye(3)
+    R = T_model_from_scanner[:3, :3]
+    Jm = R @ jac
+    return s2 * (Jm @ Jm.T) + floor2 * np.eye(3)
 
 
 def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
-                       T_init: dict[str, F64], config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
-    """Landmark registration of every view onto the reference view, in the model frame."""
+                       T_init: dict[str, F64], config: RegistrationConfig
+                       ) -> tuple[dict[str, F64], dict[str, object], dict[str, F64]]:
+    """Landmark registration of every view onto the reference view, in the model frame.
+
+    Returns the poses used (MAP with the turntable prior when ``config.prior``, else the landmarks
+    alone), the report, and the landmarks-alone poses."""
     ref = config.reference
     if ref not in meshes:
         raise RegistrationError(f"reference view {ref} is missing from the session")
     no_range: dict[str, list[str]] = {v: [] for v in meshes}
     lm_conf: dict[str, dict[str, float]] = {v: {} for v in meshes}
     lm_sens: dict[str, dict[str, float]] = {v: {} for v in meshes}
+    lm_jac: dict[str, dict[str, F64]] = {v: {} for v in meshes}
     lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence,
-                           lm_conf[v], config.landmark_hole_fit_px, lm_sens[v]) for v in meshes}
+                           lm_conf[v], config.landmark_hole_fit_px, lm_sens[v], lm_jac[v]) for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
+    T_alone: dict[str, F64] = {ref: T_init[ref]}
     rep: dict[str, object] = {}
     for v in meshes:
         if v == ref:
@@ -269,7 +361,12 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         src = apply(T_init[v], np.array([lm3[v][k] for k in common]))
         dst = np.array([ref_model[k] for k in common])
         _check_spread(v, common, dst, config.collinear_ratio)
-        if config.landmark_weights == "sensitivity":
+        if config.landmark_weights == "anisotropic":
+            # Mahalanobis weights: inverse covariance of the 3-D difference under click noise in both views
+            conf = np.linalg.inv(np.array([landmark_covariance(lm_jac[v].get(k), T_init[v], config)
+                                           + landmark_covariance(lm_jac[ref].get(k), T_init[ref], config)
+                                           for k in common]))
+        elif config.landmark_weights == "sensitivity":
             # inverse variance of the 3-D difference under click noise in both views (hole fits: 3 mm/px)
             var = np.array([min(lm_sens[v].get(k, 3.0), 3.0) ** 2 + min(lm_sens[ref].get(k, 3.0), 3.0) ** 2
                             for k in common])
@@ -277,14 +374,19 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         elif config.landmark_weights == "confidence":
             conf = np.array([lm_conf[v][k] * lm_conf[ref][k] for k in common])
         else:
-            raise RegistrationError(f"registration.landmark_weights must be 'sensitivity' or 'confidence', "
+            raise RegistrationError(f"registration.landmark_weights must be 'anisotropic', 'sensitivity' or "
+                                    f"'confidence', "
                                     f"got {config.landmark_weights!r}")
         bad = ~consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks)
         dropped = [k for k, b in zip(common, bad, strict=True) if b]
         common = [k for k, b in zip(common, bad, strict=True) if not b]
         _check_spread(v, common, dst[~bad], config.collinear_ratio)
-        M, info, src, dst, w = solve_landmarks(src, dst, conf, config, ~bad)
-        K = kabsch(src, dst, w)
+        M, info, src_k, dst_k, w = solve_landmarks(src, dst, conf, config, ~bad)
+        # the landmarks alone (no turntable prior): the paper's registration, reported separately
+        M_alone = solve_landmarks(src, dst, conf, config, ~bad, prior_on=False)[0] if config.prior else M
+        src, dst = src_k, dst_k
+        # the closed form takes scalar weights: 1 / trace of each covariance
+        K = kabsch(src, dst, 1.0 / np.trace(np.linalg.inv(w), axis1=1, axis2=2) if w.ndim == 3 else w)
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
         if not info["converged"] or rms > config.max_landmark_rms_mm:
             raise RegistrationError(f"view {v}: landmark registration did not converge (RMS {rms:.2f} mm over "
@@ -298,9 +400,13 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             "kabsch_disagreement_deg": rotation_angle_deg(M[:3, :3] @ K[:3, :3].T),
             "kabsch_disagreement_mm": float(np.linalg.norm(apply(M, c[None]) - apply(K, c[None]))),
             "correction_deg": rotation_angle_deg(M[:3, :3]),
+            "turntable_prior": bool(config.prior),
+            "landmarks_alone_vs_map_deg": rotation_angle_deg(M[:3, :3] @ M_alone[:3, :3].T),
+            "landmarks_alone_vs_map_mm": float(np.linalg.norm(apply(M, c[None]) - apply(M_alone, c[None]))),
         }
         T_out[v] = M @ T_init[v]
-    return T_out, rep
+        T_alone[v] = M_alone @ T_init[v]
+    return T_out, rep, T_alone
 
 
 def _skew_cross_rows(p: F64, n: F64) -> F64:
@@ -424,7 +530,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
 def register(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
              T_turntable: dict[str, F64], K: Intrinsics, config: RegistrationConfig) -> Registration:
     """Stage 3: landmark (Powell, Eq. 1–3) then joint point-to-plane ICP. Poses are model_from_scanner."""
-    T_lm, rep_lm = register_landmarks(meshes, landmarks_rgb, T_turntable, config)
+    T_lm, rep_lm, T_alone = register_landmarks(meshes, landmarks_rgb, T_turntable, config)
     if config.icp:
         T_fin, rep_icp = icp_joint(meshes, T_lm, K, config)
     else:
@@ -438,4 +544,4 @@ def register(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tu
         per_view[v] = {"change_from_turntable_deg": rotation_angle_deg(rel[:3, :3]),
                        "change_from_turntable_mm": float(np.linalg.norm(rel[:3, 3]))}
     return Registration(T_turntable=T_turntable, T_landmark=T_lm, T_final=T_fin, landmarks_model=lm_model,
-                        report={"landmark": rep_lm, "icp": rep_icp, "views": per_view})
+                        report={"landmark": rep_lm, "icp": rep_icp, "views": per_view}, T_landmark_alone=T_alone)
