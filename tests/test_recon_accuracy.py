@@ -94,8 +94,12 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    assert s["removed_fraction"] >= 0.85  # target 0.99: not reached, docs/reconstruction.md
+    # target 0.99: not reached (0.96-0.975 on subjects 1-3), docs/reconstruction.md
+    assert s["removed_fraction"] >= 0.95
     assert s["good_removed_fraction"] < 0.01
+    # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
+    bins = s["by_injected_offset_mm"]
+    assert bins["2.0-3.0"]["removed_fraction"] >= 0.97 and bins["3.0-5.0"]["removed_fraction"] >= 0.97
 
 
 def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

@@ -154,8 +154,11 @@ def local_fit(z: F64, usable: BoolGrid, config: SpikeConfig, sigma_mm: float = 0
 def _window_mean(a: F64, size: int) -> F64:
     """Mean of the finite values of each size×size window (NaN where none)."""
     ok = np.isfinite(a)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return ndimage.uniform_filter(np.where(ok, a, 0.0), size) / ndimage.uniform_filter(ok * 1.0, size)
+    num = ndimage.uniform_filter(np.where(ok, a, 0.0), size)
+    den = ndimage.uniform_filter(ok * 1.0, size)
+    # the filter's rounding leaves ~1e-17 instead of 0 where a window holds no value
+    has = den > 0.5 / size**2
+    return np.where(has, num / np.where(has, den, 1.0), np.nan)
 
 
 def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig) -> SpikeResult:
@@ -183,7 +186,7 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
         # the view's noise level: the median fit RMS (one fit's RMS is inflated by a neighbouring
         # spike or a crease); noisier places (far, defocused, dark) raise it locally
         sigma = float(np.median(fit.rms[fit_ok])) if fit_ok.any() else 0.15
-        local = np.clip(np.nan_to_num(_window_mean(fit.rms, win), nan=0.0), 0.0, 1e6)
+        local = np.nan_to_num(_window_mean(fit.rms, win), nan=0.0)
         thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, local))
         # one-sided, along the ray: a spike is always in front of the surface (smaller depth)
         flagged = fit_ok & in_mesh & (fit.pred - z > thr)
