@@ -1,9 +1,10 @@
 """Reconstruction benchmark: accuracy figures, time per stage, wall time and peak memory over several
 simulated subjects. Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
 
-Per subject it writes two simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle;
-and one with head motion between views and 1.5 px ≈ 1 mm clicks for the landmark-only figure),
-reconstructs both, and compares against the simulator's ground truth.
+Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
+clicks; and two with head motion between views (σ 2 mm, 1.5° per view) for the landmark figures:
+0.74 px clicks, i.e. 1 mm RMS along the surface at 0.96 mm per RGB px, the issue's 1 mm landmark
+noise, and 1.5 px clicks, ≈ 2 mm), reconstructs them, and compares against the simulator's truth.
 """
 
 from __future__ import annotations
@@ -246,7 +247,8 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
                            trials: int = 100) -> dict[str, Any]:
     """The issue's condition as stated: landmark-only registration (the pipeline's consensus + Powell,
     from the turntable start) on the true 3-D landmarks of each view, every point perturbed by
-    ``noise_mm`` RMS (isotropic); all landmarks clicked in both views. Median and p90 over trials."""
+    ``noise_mm`` RMS (isotropic, so equal weights); all landmarks clicked in both views. Median and
+    p90 over trials, for the landmarks alone and for the MAP estimate with the turntable prior."""
     from pipeline.geometry import T_scanner_from_model
     from pipeline.recon.register import RegistrationConfig, solve_landmarks
 
@@ -265,17 +267,22 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
         P = np.array([truth.landmarks_head[k] for k in common])
         Ps, Pf = apply(tv[side].T_scanner_from_head, P), apply(tv["front"].T_scanner_from_head, P)
         sd = noise_mm / np.sqrt(3.0)
-        rot, tr = [], []
+        err: dict[str, list[tuple[float, float]]] = {"alone": [], "map": []}
         for _ in range(trials):
             src = apply(T0[side], Ps + rng.normal(0, sd, P.shape))
             dst = apply(T0["front"], Pf + rng.normal(0, sd, P.shape))
-            M, _, _, _, _ = solve_landmarks(src, dst, np.ones(len(P)), cfg)
-            e = ev.pose_errors({"front": T0["front"], side: M @ T0[side]}, Tt, "front", c)[side]
-            rot.append(e["rotation_deg"])
-            tr.append(e["translation_mm"])
-        out[side] = {"landmarks": len(common), "rotation_deg_median": float(np.median(rot)),
-                     "rotation_deg_p90": float(np.percentile(rot, 90)),
-                     "translation_mm_median": float(np.median(tr)), "translation_mm_p90": float(np.percentile(tr, 90))}
+            for kind, prior_on in (("alone", False), ("map", True)):
+                M, _, _, _, _ = solve_landmarks(src, dst, np.ones(len(P)), cfg, prior_on=prior_on)
+                e = ev.pose_errors({"front": T0["front"], side: M @ T0[side]}, Tt, "front", c)[side]
+                err[kind].append((e["rotation_deg"], e["translation_mm"]))
+        out[side] = {"landmarks": len(common)}
+        for kind, rows in err.items():
+            a = np.array(rows)
+            sfx = "" if kind == "alone" else "_map"
+            out[side].update({f"rotation_deg_median{sfx}": float(np.median(a[:, 0])),
+                              f"rotation_deg_p90{sfx}": float(np.percentile(a[:, 0], 90)),
+                              f"translation_mm_median{sfx}": float(np.median(a[:, 1])),
+                              f"translation_mm_p90{sfx}": float(np.percentile(a[:, 1], 90))})
     return out
 
 
@@ -298,7 +305,19 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
                                                                               reduction_figures=False),
                        use_cache=False)
     fig["landmarks_exact_clicks"] = landmark_errors(res0, truth0)
-    # landmark-only registration with head motion between views and ≈1 mm clicks (1.5 RGB px at 0.67 mm/px)
+    # landmark registration with head motion between views and 1 mm clicks (0.74 RGB px per axis)
+    root1 = work / f"k{seed}"
+    truth1 = write_simulated_session(root1, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=0.74,
+                                     motion_mm=2.0, motion_deg=1.5)
+    res1 = reconstruct(read_session(root1), work / f"outk{seed}", ReconConfig(report_images=False,
+                                                                             reduction_figures=False),
+                       use_cache=False)
+    Tt1, c1 = true_poses(truth1), np.array([0.0, 0.0, 900.0])
+    fig["one_mm_clicks_session"] = {
+        "landmarks_alone": ev.pose_errors(res1.registration.T_landmark_alone, Tt1, "front", c1),
+        "landmarks_map": ev.pose_errors(res1.registration.T_landmark, Tt1, "front", c1),
+        "icp_registration": ev.pose_errors(res1.registration.T_final, Tt1, "front", c1)}
+    # and with 1.5 px clicks (≈ 2 mm RMS along the surface)
     root2 = work / f"m{seed}"
     truth2 = write_simulated_session(root2, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.5,
                                      motion_mm=2.0, motion_deg=1.5)
@@ -308,6 +327,7 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     Tt = true_poses(truth2)
     c = np.array([0.0, 0.0, 900.0])
     fig["motion_session"] = {"landmark_registration": ev.pose_errors(res2.registration.T_landmark, Tt, "front", c),
+                             "landmarks_alone": ev.pose_errors(res2.registration.T_landmark_alone, Tt, "front", c),
                              "icp_registration": ev.pose_errors(res2.registration.T_final, Tt, "front", c),
                              "turntable_only": ev.pose_errors(res2.registration.T_turntable, Tt, "front", c),
                              "ideal_landmark_bound": landmark_bound(truth2),
@@ -411,6 +431,17 @@ def main() -> None:
         return float(max(vals))
 
     out["summary"] = {
+        "landmark_1mm_clicks_alone_rotation_deg_max": worst_views(["one_mm_clicks_session", "landmarks_alone"],
+                                                                  "rotation_deg"),
+        "landmark_1mm_clicks_alone_translation_mm_max": worst_views(["one_mm_clicks_session", "landmarks_alone"],
+                                                                    "translation_mm"),
+        "landmark_1mm_clicks_map_rotation_deg_max": worst_views(["one_mm_clicks_session", "landmarks_map"],
+                                                                "rotation_deg"),
+        "landmark_1mm_clicks_map_translation_mm_max": worst_views(["one_mm_clicks_session", "landmarks_map"],
+                                                                  "translation_mm"),
+        "landmark_1p5px_alone_rotation_deg_max": worst_views(["motion_session", "landmarks_alone"], "rotation_deg"),
+        "landmark_1p5px_alone_translation_mm_max": worst_views(["motion_session", "landmarks_alone"],
+                                                               "translation_mm"),
         "landmark_rotation_deg_max": worst_views(["motion_session", "landmark_registration"], "rotation_deg"),
         "landmark_1mm_3d_noise_rotation_deg_median_max": worst_views(
             ["motion_session", "landmark_only_1mm_3d_noise"], "rotation_deg_median"),
@@ -420,6 +451,12 @@ def main() -> None:
             ["motion_session", "landmark_only_1mm_3d_noise"], "translation_mm_median"),
         "landmark_1mm_3d_noise_translation_mm_p90_max": worst_views(
             ["motion_session", "landmark_only_1mm_3d_noise"], "translation_mm_p90"),
+        "landmark_1mm_3d_noise_map_rotation_deg_median_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "rotation_deg_median_map"),
+        "landmark_1mm_3d_noise_map_rotation_deg_p90_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "rotation_deg_p90_map"),
+        "landmark_1mm_3d_noise_map_translation_mm_p90_max": worst_views(
+            ["motion_session", "landmark_only_1mm_3d_noise"], "translation_mm_p90_map"),
         "landmark_translation_mm_max": worst_views(["motion_session", "landmark_registration"], "translation_mm"),
         "icp_rotation_deg_max": worst_views(["icp_registration"], "rotation_deg"),
         "icp_translation_mm_max": worst_views(["icp_registration"], "translation_mm"),
