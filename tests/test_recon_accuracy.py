@@ -177,13 +177,11 @@ def test_landmarks_without_range_are_ray_cast(tmp_path: Path) -> None:
     errs = dict(zip(names, err, strict=True))
     assert max(errs[n] for n in RAY_CAST_LANDMARKS) <= 2.0, {n: round(errs[n], 2) for n in RAY_CAST_LANDMARKS}
     assert np.median(err) <= 0.5
-    # with exact clicks, landmark-only registration (click-sensitivity weights) is inside the figure
-    for view, e in accuracy_poses(res, truth).items():
-        assert e["rotation_deg"] < 0.5 and e["translation_mm"] < 1.0, view
-
-
-def accuracy_poses(res: ReconResult, truth: SessionTruth) -> dict[str, dict[str, float]]:
-    return ev.pose_errors(res.registration.T_landmark, bench.true_poses(truth), "front", np.array([0.0, 0.0, 900.0]))
+    # with exact clicks, landmark registration is inside the figure: the MAP estimate with the
+    # turntable prior (the pipeline's pose) and the landmarks alone (Mahalanobis weights, no prior)
+    for poses in (res.registration.T_landmark, res.registration.T_landmark_alone):
+        for view, e in ev.pose_errors(poses, bench.true_poses(truth), "front", np.array([0.0, 0.0, 900.0])).items():
+            assert e["rotation_deg"] < 0.5 and e["translation_mm"] < 1.0, view
 
 
 def test_changed_parameter_recomputes_only_downstream(
