@@ -30,6 +30,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from numpy.typing import NDArray
 
+from pipeline.anim import kernels
+from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face
 from pipeline.anim.muscles import MUSCLES
 from pipeline.anim.skin import tet_volumes
@@ -55,11 +57,6 @@ class StepInfo:
     step_residual_mN: float = 0.0   # implicit: max imbalance of the step's own equation (inertia included)
 
 
-def _cross_rows(a: F64, b: F64) -> F64:
-    """Cross products of column vectors stored as rows (3, N)."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 class Springs:
     """Vectorised elastic energy and gradient of all springs plus the bone tethers."""
 
@@ -82,16 +79,15 @@ class Springs:
         V0 = tet_volumes(s.rest, s.tets)
         keep = DEGENERATE_FRACTION * np.median(np.abs(V0)) < V0   # slivers and folds at rest: skipped
         t = s.tets[keep]
-        self.tets = t
         self.rest = s.rest
         self.V0 = V0[keep]
         # each prism is split twice (mirror symmetry), so each tetrahedron carries half the term
         self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
         # tetrahedra that must never invert: tissue (not cut by the lip line) with no prescribed node
         self.tissue = (face.tet_scale[keep] == 1.0) & ~face.kinematic[t].any(1)
-        self.e0, self.e1 = e[:, 0].copy(), e[:, 1].copy()
-        self.t0, self.t1, self.t2, self.t3 = (t[:, i].copy() for i in range(4))
-        self.scatter = np.concatenate([self.e0, self.e1, self.t0, self.t1, self.t2, self.t3])
+        self.e0 = np.ascontiguousarray(e[:, 0], dtype=np.int64)
+        self.e1 = np.ascontiguousarray(e[:, 1], dtype=np.int64)
+        self.tets = np.ascontiguousarray(t, dtype=np.int64)
         self.last_ratio = np.ones(len(t))   # V/V0 per tetrahedron at the last evaluation
         self.last_tension = np.zeros(m)     # spring tensions (mN) at the last evaluation
 
@@ -117,34 +113,22 @@ class Springs:
         """Spring and volume energy (µJ) and gradient (n, 3) mN at x; ``inf`` when a tissue
         tetrahedron not in ``exempt`` is inverted. Sets ``last_ratio`` (V/V0) and ``last_tension``.
 
-        Computed on coordinate rows (3, ·) and scattered by one bincount per axis (faster than
-        row-major cross products and sparse incidence products at this size)."""
-        X = np.ascontiguousarray(x.T)
-        dx = X[:, self.e0] - X[:, self.e1]
-        L = np.sqrt(dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2])
-        eps = (L - self.d) / self.d
-        u1 = 1.0 + np.abs(eps)
-        p = np.exp(self.a2 * np.log(u1))
-        self.last_tension = tension = self.k0 * p * eps
-        a2 = self.a2
-        w = self.k0 * self.d * ((p * u1 * u1 - 1.0) / (a2 + 2.0) - (p * u1 - 1.0) / (a2 + 1.0))
-        fs = dx * (tension / np.maximum(L, 1e-12))
-        P0 = X[:, self.t0]
-        e1, e2, e3 = X[:, self.t1] - P0, X[:, self.t2] - P0, X[:, self.t3] - P0
-        c23 = _cross_rows(e2, e3)
-        c31 = _cross_rows(e3, e1)
-        c12 = _cross_rows(e1, e2)
-        self.last_ratio = ratio = (c12[0] * e3[0] + c12[1] * e3[1] + c12[2] * e3[2]) / (6.0 * self.V0)
-        if exempt is not None and np.any((ratio <= 0.0) & self.tissue & ~exempt):
-            return np.inf, np.zeros_like(x)   # a newly inverted element: the line search backs off
-        lr = ratio - 1.0
-        dEdV = self.kv * lr / (6.0 * self.V0)
-        g1, g2, g3 = c23 * dEdV, c31 * dEdV, c12 * dEdV
-        weights = np.concatenate([fs, -fs, -(g1 + g2 + g3), g1, g2, g3], axis=1)
+        One compiled pass over springs and tetrahedra (:func:`pipeline.anim.kernels.elastic_energy_grad`);
+        fresh output arrays each call, because the solver keeps the last ones of an accepted state."""
         g = np.empty_like(x)
-        for k in range(3):
-            g[:, k] = np.bincount(self.scatter, weights=weights[k], minlength=self.n)
-        return float(w.sum() + 0.5 * (self.kv * lr * lr).sum()), g
+        self.last_tension = np.empty(len(self.d))
+        self.last_ratio = np.empty(len(self.V0))
+        check = self.tissue if exempt is None else self.tissue & ~exempt
+        e, inverted = kernels.elastic_energy_grad(np.ascontiguousarray(x), self.e0, self.e1, self.d, self.k0,
+                                                  self.a2, self.tets, self.V0, self.kv, check,
+                                                  exempt is not None, g, self.last_tension, self.last_ratio)
+        if inverted:
+            return np.inf, np.zeros_like(x)   # a newly inverted element: the line search backs off
+        return float(e), g
+
+    def inverts(self, x: F64, exempt: NDArray[np.bool_]) -> bool:
+        """Whether a tissue tetrahedron not in ``exempt`` is inverted at x (volumes only)."""
+        return bool(kernels.any_inverted(np.ascontiguousarray(x), self.tets, self.V0, self.tissue & ~exempt))
 
     def laplacian(self) -> sp.csr_matrix:
         """Σ (k0/d) (e_i − e_j)(e_i − e_j)ᵀ + tether diagonal: the rest stiffness, per coordinate."""
@@ -160,6 +144,35 @@ class Springs:
         i, j = pairs[:, 0], pairs[:, 1]
         Kv = sp.csr_matrix((np.r_[wv, wv, -wv, -wv], (np.r_[i, j, i, j], np.r_[i, j, j, i])), shape=(self.n, self.n))
         return (K + Kv).tocsr()
+
+
+class Prefactored:
+    """A⁻¹ on the rows ``rows`` of a symmetric positive definite A (n × n), for (n, 3) right-hand sides.
+
+    Factored once by SuperLU with the minimum-degree ordering of A + Aᵀ and diagonal pivots, which for
+    a symmetric positive definite matrix gives P A Pᵀ = L U with U = D Lᵀ; only L and D are kept (half
+    the memory the solve streams) and the two triangular solves run in
+    :func:`pipeline.anim.kernels.ldl_solve`, all three columns in one pass."""
+
+    def __init__(self, A: sp.spmatrix, rows: NDArray[np.int64]) -> None:
+        sub = sp.csc_matrix(A)[rows][:, rows].tocsc()
+        lu = sla.splu(sub, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if not np.array_equal(lu.perm_r, lu.perm_c) or np.any(lu.U.diagonal() <= 0):
+            raise AnimationError("the solver matrix is not positive definite; check the tissue parameters")
+        Ls = sp.tril(lu.L.tocsc(), -1).tocsc()
+        Ls.sort_indices()
+        self.nnz = int(Ls.nnz) + len(rows)
+        self.rows = np.asarray(rows, dtype=np.int32)
+        order = np.empty(len(rows), dtype=np.int32)
+        order[lu.perm_c] = np.arange(len(rows), dtype=np.int32)   # perm_c[i]: position of local row i
+        self.factors = (order, Ls.indptr.astype(np.int32), Ls.indices.astype(np.int32),
+                        np.ascontiguousarray(Ls.data), 1.0 / lu.U.diagonal())
+
+    def solve(self, q: F64) -> F64:
+        """A⁻¹ q on the factored rows, zero elsewhere; q is (n, 3)."""
+        out = np.empty_like(q)
+        kernels.ldl_solve(np.ascontiguousarray(q), self.rows, *self.factors, out)
+        return out
 
 
 class _Solver:
@@ -292,26 +305,27 @@ class ImplicitEuler(_Solver):
     prefactored solve (the first quasi-Newton iterate is then the linearly implicit Euler step)."""
 
     def __init__(self, face: Face, dt: float = 1.0 / 60.0, max_iterations: int = 1,
-                 tolerance_mN: float = 1e-3, history: int = 4) -> None:
+                 tolerance_mN: float = 1e-3, history: int = 4, step_tolerance_mm: float = 0.0) -> None:
         super().__init__(face, dt)
         h = self.dt
         self.minert = (1.0 + h * self.c) * self.m / h**2          # (n,) kg/s²
         A = self.springs.laplacian() + sp.diags(self.minert)
-        fi = np.nonzero(self.free)[0]
-        self.fi = fi
-        self.lu = sla.splu(A[fi][:, fi].tocsc(), permc_spec="MMD_AT_PLUS_A")
+        self.fi = np.nonzero(self.free)[0]
+        self.h0 = Prefactored(A, self.fi)
         self.max_iterations = max_iterations
         self.tolerance = tolerance_mN
+        self.step_tolerance = step_tolerance_mm
         self.history = history
+        # L-BFGS curvature pairs (s, y), kept from step to step: the elastic Hessian changes little
+        # between frames and the inertia term not at all, so one iteration per frame can use them
+        self._pairs: tuple[list[F64], list[F64]] = ([], [])
         self.static_residual = np.zeros_like(self.x)
         # elastic energy, gradient and V/V0 at self.x (valid while self.x is unchanged)
         self._cache: tuple[F64, float, F64, F64] | None = None
         self._last: tuple[F64, float, F64, F64] = (self.x, np.nan, self.x, self.springs.last_ratio)
 
     def _apply_h0(self, q: F64) -> F64:
-        out = np.zeros_like(q)
-        out[self.fi] = self.lu.solve(np.asfortranarray(q[self.fi]))
-        return out
+        return self.h0.solve(q)
 
     def static_correction_mm(self) -> float:
         """Largest node move the remaining static force imbalance asks for, ‖A⁻¹ r‖∞ (mm), with A the
@@ -344,6 +358,49 @@ class ImplicitEuler(_Solver):
         e += ec + 0.5 * float((self.minert * np.einsum("ij,ij->i", dz, dz)).sum()) - float((f_mus * z).sum())
         return e, gs + self.minert[:, None] * dz, gs
 
+    def _direction(self, g: F64) -> tuple[F64, float]:
+        """L-BFGS direction (two-loop recursion, prefactored A⁻¹ as the initial inverse Hessian) with
+        the into-bone part removed at contact nodes, and its slope g·d; falls back to −A⁻¹g (and
+        drops the pairs) when that is not a descent direction."""
+        S, Y = self._pairs
+        q = g.copy()
+        alphas = []
+        for s_, y_ in zip(reversed(S), reversed(Y), strict=True):
+            rho = 1.0 / float((y_ * s_).sum())
+            al = rho * float((s_ * q).sum())
+            alphas.append((rho, al))
+            q -= al * y_
+        r = self._apply_h0(q)
+        for (s_, y_), (rho, al) in zip(zip(S, Y, strict=True), reversed(alphas), strict=True):
+            be = rho * float((y_ * r).sum())
+            r += (al - be) * s_
+        d = self._unilateral(-r)
+        slope = float((g * d).sum())
+        if slope >= 0 and S:
+            S.clear()
+            Y.clear()
+            d = self._unilateral(-self._apply_h0(g))
+            slope = float((g * d).sum())
+        return d, slope
+
+    def _line_search(self, z: F64, d: F64, e: float, slope: float, y: F64, tether: tuple[F64, F64],
+                     f_mus: F64, exempt: NDArray[np.bool_]) -> tuple[F64, float, F64, F64] | None:
+        """Backtracking (Armijo) along d from z: the first trial that inverts no tissue element and
+        lowers the incremental potential enough, as (z, E, ∇E, static gradient); None if none does."""
+        if slope >= 0:
+            return None
+        t = 1.0
+        for _ in range(16):
+            z_new = z + t * d
+            if self.springs.inverts(z_new, exempt):       # cheap volume test before the energy
+                t *= 0.5
+                continue
+            e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, exempt)
+            if np.isfinite(e_new) and e_new <= e + 1e-4 * t * slope:
+                return z_new, e_new, g_new, gs_new
+            t *= 0.5
+        return None
+
     def step(self) -> StepInfo:
         h = self.dt
         kin, tether = self._targets()
@@ -362,45 +419,31 @@ class ImplicitEuler(_Solver):
             # several iterations: the inertial prediction y is the better start when it is admissible
             z_pred = y.copy()
             z_pred[~self.free] = kin[~self.free]
-            e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
-            if np.isfinite(e_p):
-                z, e, g, gs = z_pred, e_p, g_p, gs_p
+            if not self.springs.inverts(z_pred, exempt):
+                e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
+                if e_p < e:
+                    z, e, g, gs = z_pred, e_p, g_p, gs_p
         g[~self.free] = 0.0
-        S: list[F64] = []
-        Y: list[F64] = []
+        S, Y = self._pairs
         it = 0
         for it in range(1, self.max_iterations + 1):
             if np.abs(g).max() < self.tolerance:
                 it -= 1
                 break
-            # L-BFGS two-loop recursion with the prefactored A⁻¹ as initial inverse Hessian
-            q = g.copy()
-            alphas = []
-            for s_, y_ in zip(reversed(S), reversed(Y), strict=True):
-                rho = 1.0 / float((y_ * s_).sum())
-                al = rho * float((s_ * q).sum())
-                alphas.append((rho, al))
-                q -= al * y_
-            r = self._apply_h0(q)
-            for (s_, y_), (rho, al) in zip(zip(S, Y, strict=True), reversed(alphas), strict=True):
-                be = rho * float((y_ * r).sum())
-                r += (al - be) * s_
-            d = self._unilateral(-r)
-            slope = float((g * d).sum())
-            if slope >= 0:                                     # not a descent direction: restart
+            d, slope = self._direction(g)
+            if it > 1 and np.abs(d).max() < self.step_tolerance:
+                it -= 1                                        # what is left to move is negligible
+                break
+            found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt)
+            if found is None and S:                            # stale curvature pairs: plain A⁻¹ step
                 S.clear()
                 Y.clear()
-                d = self._unilateral(-self._apply_h0(g))
-                slope = float((g * d).sum())
-            t = 1.0
-            for _ in range(16):
-                z_new = z + t * d
-                e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, exempt)
-                if np.isfinite(e_new) and e_new <= e + 1e-4 * t * slope:
-                    break
-                t *= 0.5
-            else:
+                d, slope = self._direction(g)
+                found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt)
+            if found is None:
+                it -= 1
                 break                                           # no decrease possible: converged
+            z_new, e_new, g_new, gs_new = found
             g_new[~self.free] = 0.0
             s_step, y_step = z_new - z, g_new - g
             if float((s_step * y_step).sum()) > 1e-12:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.anim import kernels
 from pipeline.anim.errors import AnimationError
 
 F64 = NDArray[np.float64]
@@ -126,13 +127,17 @@ class Skull:
         qj = (q - CONDYLE_AXIS_POINT) @ Rj + CONDYLE_AXIS_POINT
         return q, qj
 
+    def _kernel_args(self) -> tuple[F64, F64, F64, F64, F64, F64, F64, NDArray[np.bool_]]:
+        """The fit, jaw rotation and ellipsoids as contiguous arrays for pipeline.anim.kernels."""
+        c = np.ascontiguousarray
+        return (c(self.R, dtype=np.float64), c(self.s, dtype=np.float64), c(self.t, dtype=np.float64),
+                self._jaw_rot(self.jaw_deg), CONDYLE_AXIS_POINT, c(self.centres, dtype=np.float64),
+                c(self.axes, dtype=np.float64), c(self.jaw_part, dtype=np.bool_))
+
     def inside_value(self, p: F64) -> F64:
-        """min over ellipsoids of |(q − c)/a|² (N,): < 1 means inside the skull."""
-        q, qj = self._local(p)
-        out = np.full(len(q), np.inf)
-        for c, a, jaw in zip(self.centres, self.axes, self.jaw_part, strict=True):
-            qq = qj if jaw else q
-            out = np.minimum(out, (((qq - c) / a) ** 2).sum(1))
+        """min over ellipsoids of |(q − c)/a|² (N,): < 1 means inside the skull (compiled loop)."""
+        pts = np.ascontiguousarray(np.asarray(p, dtype=np.float64).reshape(-1, 3))
+        out: F64 = kernels.inside_value(pts, *self._kernel_args())
         return out
 
     def pull_back(self, p_old: F64, p_new: F64) -> tuple[F64, NDArray[np.bool_]]:
@@ -165,26 +170,11 @@ class Skull:
         For each ellipsoid with normalised radius r = |(q − c)/a| < 1 + band, the energy is
         ½ k ((1 + band − r) ℓ)², ℓ the ellipsoid's mean semi-axis in model mm, so the solver itself
         keeps skin off the bone; :meth:`project_out` stays as the hard guarantee."""
-        q, qj = self._local(p)
-        Rj = self._jaw_rot(self.jaw_deg)
-        e = 0.0
-        g = np.zeros_like(np.asarray(p, dtype=np.float64))
-        for c, a, jaw in zip(self.centres, self.axes, self.jaw_part, strict=True):
-            qq = qj if jaw else q
-            rel = (qq - c) / a
-            r = np.sqrt((rel * rel).sum(1))
-            hit = r < 1.0 + band
-            if not hit.any():
-                continue
-            ell = float(np.cbrt(np.prod(a * self.s)))
-            pen = (1.0 + band - r[hit]) * ell
-            e += 0.5 * k_mN_mm * float((pen * pen).sum())
-            # dE/dq = −k pen ℓ · rel / (r a)
-            gq = -(k_mN_mm * pen * ell / np.maximum(r[hit], 1e-9))[:, None] * rel[hit] / a
-            if jaw:
-                gq = gq @ Rj.T
-            g[hit] += (gq / self.s) @ self.R.T
-        return e, g
+        pts = np.ascontiguousarray(np.asarray(p, dtype=np.float64).reshape(-1, 3))
+        g = np.zeros_like(pts)
+        ell = np.cbrt(np.prod(self.axes * self.s, axis=1))
+        e = kernels.contact(pts, float(k_mN_mm), float(band), *self._kernel_args(), ell, g)
+        return float(e), g
 
     def project_out(self, p: F64, margin: float = 1e-3) -> tuple[F64, NDArray[np.bool_]]:
         """Push points inside any ellipsoid radially onto its surface. Returns (points, moved mask)."""

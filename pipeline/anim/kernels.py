@@ -1,0 +1,232 @@
+"""Compiled inner loops of the face dynamics (numba, cached on disk): the fused spring + volume energy
+and gradient, the prefactored triangular solves and the ellipsoid-skull inside test and contact.
+
+Each kernel is one pass over its elements with scalar arithmetic and a direct scatter; the numpy
+versions they replace needed about twenty temporaries of the element count and a bincount per axis.
+Units follow pipeline.anim.dynamics: mm, kg, s, mN, µJ. All kernels are single-threaded (the
+benchmark bar is one core) and compiled with ``cache=True`` so only the first run on a machine pays
+the compile time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+I32 = NDArray[np.int32]
+BOOL = NDArray[np.bool_]
+
+LOG_FROM = 0.1     # V/V0 below which the volume energy continues quadratically (C², finite at V = 0)
+_LN = float(np.log(LOG_FROM))
+_W0, _W1, _W2 = 0.5 * _LN * _LN, _LN / LOG_FROM, (1.0 - _LN) / LOG_FROM**2   # ½ln²r and its derivatives
+
+
+@njit(cache=True, nogil=True)
+def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
+                        tets: I64, V0: F64, kv: F64, check: BOOL, do_check: bool,
+                        g: F64, tension: F64, ratio: F64) -> tuple[float, bool]:
+    """Spring (Eq. 5–7, strain form) plus volume energy (µJ) of node positions ``x`` (n, 3).
+
+    Writes the gradient into ``g`` (n, 3) mN, the spring tensions into ``tension`` (S,) mN and V/V0
+    into ``ratio`` (T,). With ``do_check``, returns ``(inf, True)`` as soon as a tetrahedron flagged
+    in ``check`` has V/V0 ≤ 0 (``g`` is then incomplete)."""
+    g[:] = 0.0
+    w = 0.0
+    for s in range(e0.shape[0]):
+        i = e0[s]
+        j = e1[s]
+        dx = x[i, 0] - x[j, 0]
+        dy = x[i, 1] - x[j, 1]
+        dz = x[i, 2] - x[j, 2]
+        L = np.sqrt(dx * dx + dy * dy + dz * dz)
+        ds = d[s]
+        eps = (L - ds) / ds
+        u1 = 1.0 + abs(eps)
+        p = u1 * u1 * u1 if a2 == 3.0 else np.exp(a2 * np.log(u1))   # a = 1.5 is the default law
+        t = k0[s] * p * eps
+        tension[s] = t
+        w += k0[s] * ds * ((p * u1 * u1 - 1.0) / (a2 + 2.0) - (p * u1 - 1.0) / (a2 + 1.0))
+        f = t / max(L, 1e-12)
+        g[i, 0] += f * dx
+        g[i, 1] += f * dy
+        g[i, 2] += f * dz
+        g[j, 0] -= f * dx
+        g[j, 1] -= f * dy
+        g[j, 2] -= f * dz
+    for k in range(tets.shape[0]):
+        a = tets[k, 0]
+        b = tets[k, 1]
+        c = tets[k, 2]
+        q = tets[k, 3]
+        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
+        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
+        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
+        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
+        # c23 = v × w, c31 = w × u, c12 = u × v: gradients of 6V with respect to b, c, q
+        c23x, c23y, c23z = vy * wz - vz * wy, vz * wx - vx * wz, vx * wy - vy * wx
+        c31x, c31y, c31z = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
+        c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        six_v0 = 6.0 * V0[k]
+        r = (c12x * wx + c12y * wy + c12z * wz) / six_v0
+        ratio[k] = r
+        if do_check and r <= 0.0 and check[k]:
+            return np.inf, True
+        if r > LOG_FROM:                # ½ κ|V0| ln²(V/V0) and its r-derivative
+            lr = np.log(r)
+            w += 0.5 * kv[k] * lr * lr
+            dw = kv[k] * lr / r
+        else:                           # its quadratic continuation below LOG_FROM (finite at 0)
+            dr = r - LOG_FROM
+            w += kv[k] * (_W0 + _W1 * dr + 0.5 * _W2 * dr * dr)
+            dw = kv[k] * (_W1 + _W2 * dr)
+        s_ = dw / six_v0
+        g[b, 0] += s_ * c23x
+        g[b, 1] += s_ * c23y
+        g[b, 2] += s_ * c23z
+        g[c, 0] += s_ * c31x
+        g[c, 1] += s_ * c31y
+        g[c, 2] += s_ * c31z
+        g[q, 0] += s_ * c12x
+        g[q, 1] += s_ * c12y
+        g[q, 2] += s_ * c12z
+        g[a, 0] -= s_ * (c23x + c31x + c12x)
+        g[a, 1] -= s_ * (c23y + c31y + c12y)
+        g[a, 2] -= s_ * (c23z + c31z + c12z)
+    return w, False
+
+
+@njit(cache=True, nogil=True)
+def ldl_solve(q: F64, rows: I32, perm: I32, Lp: I32, Li: I32, Lx: F64, inv_d: F64, out: F64) -> None:
+    """Solve A z = q on the factored rows for all three columns at once, A[rows][:, rows] = Pᵀ L D Lᵀ P
+    with L unit lower triangular (strict part in CSC ``Lp, Li, Lx``), 1/D in ``inv_d`` and ``perm``
+    the elimination order (``perm[k]`` = local row eliminated k-th). Other rows of ``out`` are zero."""
+    n = perm.shape[0]
+    y = np.empty((n, 3))
+    for k in range(n):
+        r = rows[perm[k]]
+        y[k, 0] = q[r, 0]
+        y[k, 1] = q[r, 1]
+        y[k, 2] = q[r, 2]
+    for j in range(n):                     # L y' = y (column-oriented scatter)
+        y0, y1, y2 = y[j, 0], y[j, 1], y[j, 2]
+        for p in range(Lp[j], Lp[j + 1]):
+            i = Li[p]
+            v = Lx[p]
+            y[i, 0] -= v * y0
+            y[i, 1] -= v * y1
+            y[i, 2] -= v * y2
+    for j in range(n - 1, -1, -1):         # Lᵀ z = D⁻¹ y' (row-oriented gather on the same columns)
+        s0 = y[j, 0] * inv_d[j]
+        s1 = y[j, 1] * inv_d[j]
+        s2 = y[j, 2] * inv_d[j]
+        for p in range(Lp[j], Lp[j + 1]):
+            i = Li[p]
+            v = Lx[p]
+            s0 -= v * y[i, 0]
+            s1 -= v * y[i, 1]
+            s2 -= v * y[i, 2]
+        y[j, 0], y[j, 1], y[j, 2] = s0, s1, s2
+    out[:] = 0.0
+    for k in range(n):
+        r = rows[perm[k]]
+        out[r, 0] = y[k, 0]
+        out[r, 1] = y[k, 1]
+        out[r, 2] = y[k, 2]
+
+
+@njit(cache=True, nogil=True)
+def _canonical(p: F64, i: int, R: F64, s: F64, t: F64, Rj: F64, cpt: F64) -> tuple[float, float, float,
+                                                                                     float, float, float]:
+    """Canonical coordinates q = ((p − t) R)/s of point i, and qj (jaw rotation undone)."""
+    px, py, pz = p[i, 0] - t[0], p[i, 1] - t[1], p[i, 2] - t[2]
+    qx = (px * R[0, 0] + py * R[1, 0] + pz * R[2, 0]) / s[0]
+    qy = (px * R[0, 1] + py * R[1, 1] + pz * R[2, 1]) / s[1]
+    qz = (px * R[0, 2] + py * R[1, 2] + pz * R[2, 2]) / s[2]
+    rx, ry, rz = qx - cpt[0], qy - cpt[1], qz - cpt[2]
+    jx = rx * Rj[0, 0] + ry * Rj[1, 0] + rz * Rj[2, 0] + cpt[0]
+    jy = rx * Rj[0, 1] + ry * Rj[1, 1] + rz * Rj[2, 1] + cpt[1]
+    jz = rx * Rj[0, 2] + ry * Rj[1, 2] + rz * Rj[2, 2] + cpt[2]
+    return qx, qy, qz, jx, jy, jz
+
+
+@njit(cache=True, nogil=True)
+def inside_value(p: F64, R: F64, s: F64, t: F64, Rj: F64, cpt: F64,
+                 centres: F64, axes: F64, jaw: BOOL) -> F64:
+    """min over ellipsoids of |(q − c)/a|² per point (N,): < 1 inside the skull."""
+    n = p.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        qx, qy, qz, jx, jy, jz = _canonical(p, i, R, s, t, Rj, cpt)
+        best = np.inf
+        for e in range(centres.shape[0]):
+            if jaw[e]:
+                ux, uy, uz = jx, jy, jz
+            else:
+                ux, uy, uz = qx, qy, qz
+            a0 = (ux - centres[e, 0]) / axes[e, 0]
+            a1 = (uy - centres[e, 1]) / axes[e, 1]
+            a2 = (uz - centres[e, 2]) / axes[e, 2]
+            v = a0 * a0 + a1 * a1 + a2 * a2
+            if v < best:
+                best = v
+        out[i] = best
+    return out
+
+
+@njit(cache=True, nogil=True)
+def contact(p: F64, k: float, band: float, R: F64, s: F64, t: F64, Rj: F64, cpt: F64,
+            centres: F64, axes: F64, jaw: BOOL, ell: F64, g: F64) -> float:
+    """Skull penalty ½ k ((1 + band − r) ℓ)² summed over points (N, 3) and ellipsoids with
+    r < 1 + band; adds its gradient (mN) to ``g`` (N, 3) and returns the energy (µJ)."""
+    e_sum = 0.0
+    for i in range(p.shape[0]):
+        qx, qy, qz, jx, jy, jz = _canonical(p, i, R, s, t, Rj, cpt)
+        for e in range(centres.shape[0]):
+            if jaw[e]:
+                ux, uy, uz = jx, jy, jz
+            else:
+                ux, uy, uz = qx, qy, qz
+            a0 = (ux - centres[e, 0]) / axes[e, 0]
+            a1 = (uy - centres[e, 1]) / axes[e, 1]
+            a2 = (uz - centres[e, 2]) / axes[e, 2]
+            r = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            if r >= 1.0 + band:
+                continue
+            pen = (1.0 + band - r) * ell[e]
+            e_sum += 0.5 * k * pen * pen
+            f = -k * pen * ell[e] / max(r, 1e-9)
+            gx, gy, gz = f * a0 / axes[e, 0], f * a1 / axes[e, 1], f * a2 / axes[e, 2]
+            if jaw[e]:      # qj = (q − C) Rj + C, so dE/dq = dE/dqj · Rjᵀ
+                gx, gy, gz = (gx * Rj[0, 0] + gy * Rj[0, 1] + gz * Rj[0, 2],
+                              gx * Rj[1, 0] + gy * Rj[1, 1] + gz * Rj[1, 2],
+                              gx * Rj[2, 0] + gy * Rj[2, 1] + gz * Rj[2, 2])
+            gx, gy, gz = gx / s[0], gy / s[1], gz / s[2]
+            g[i, 0] += gx * R[0, 0] + gy * R[0, 1] + gz * R[0, 2]
+            g[i, 1] += gx * R[1, 0] + gy * R[1, 1] + gz * R[1, 2]
+            g[i, 2] += gx * R[2, 0] + gy * R[2, 1] + gz * R[2, 2]
+    return e_sum
+
+
+@njit(cache=True, nogil=True)
+def any_inverted(x: F64, tets: I64, V0: F64, check: BOOL) -> bool:
+    """Whether any tetrahedron flagged in ``check`` has V/V0 ≤ 0 at ``x`` (the line search's cheap
+    feasibility test before a full energy evaluation)."""
+    for k in range(tets.shape[0]):
+        if not check[k]:
+            continue
+        a = tets[k, 0]
+        b = tets[k, 1]
+        c = tets[k, 2]
+        q = tets[k, 3]
+        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
+        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
+        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
+        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
+        six_v = (uy * vz - uz * vy) * wx + (uz * vx - ux * vz) * wy + (ux * vy - uy * vx) * wz
+        if six_v / V0[k] <= 0.0:
+            return True
+    return False
+
