@@ -205,9 +205,19 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
     return out
 
 
+def rotvec_matrix(w: F64) -> F64:
+    """Rotation matrix of a rotation vector (rad), Rodrigues' formula (Powell evaluates it thousands
+    of times; scipy's Rotation costs 10× more per call)."""
+    th = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
 def rotvec_T(x: F64, centre: F64) -> F64:
     """Rigid transform from 6 parameters: rotation vector (rad) about ``centre`` and translation (mm)."""
-    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    R = rotvec_matrix(np.asarray(x[:3], dtype=np.float64))
     return homogeneous(R, centre - R @ centre + x[3:6])
 
 
@@ -240,8 +250,10 @@ def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
     W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
     pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
 
+    rel = src - centre
+
     def energy(x: F64) -> float:
-        r = apply(rotvec_T(x, centre), src) - dst
+        r = rel @ rotvec_matrix(x[:3]).T + (centre + x[3:6]) - dst  # = apply(rotvec_T(x, centre), src) - dst
         return float(np.einsum("ni,nij,nj->", r, W, r) + pr @ (x * x))
 
     res = minimize(energy, np.zeros(6), method="Powell", options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
