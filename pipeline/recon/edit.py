@@ -33,6 +33,7 @@ class EditConfig:
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
+    fair_order: int = 2
 
 
 @dataclass
@@ -46,44 +47,56 @@ def _disk(radius: int) -> NDArray[np.bool_]:
     return np.asarray(x * x + y * y <= radius * radius)
 
 
-def fair_fill(radius: F64, unknown: NDArray[np.bool_]) -> F64:
-    """Fill ``unknown`` cells of ``radius`` minimising Σ(Δr)² (5-point Laplacian) with all other finite
-    cells fixed. Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
+def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2) -> F64:
+    """Fill ``unknown`` cells of ``radius`` minimising the discrete fairing energy with all other
+    finite cells fixed: order 2 = Σ(Δr)² (thin plate, 5-point Laplacian), order 3 = Σ|∇Δr|² (a patch
+    whose curvature also continues the rim's). Returns a copy; unknown cells with no finite
+    neighbourhood stay NaN."""
     out = radius.copy()
     if not unknown.any():
         return out
     h, w = radius.shape
     known = np.isfinite(radius) & ~unknown
     domain = unknown | known
-    uid = -np.ones(h * w, dtype=np.int64)
-    uflat = np.flatnonzero(unknown)
-    uid[uflat] = np.arange(len(uflat))
-    # Laplacian rows at cells whose whole stencil lies in the domain and touches an unknown
-    near = ndimage.binary_dilation(unknown, structure=ndimage.generate_binary_structure(2, 1))
-    centres = near & domain
+    cross = ndimage.generate_binary_structure(2, 1)
+    # Laplacian rows at cells whose whole stencil lies in the domain, near enough to an unknown
+    centres = ndimage.binary_dilation(unknown, structure=cross, iterations=order - 1) & domain
     centres[0, :] = centres[-1, :] = False
     centres[:, 0] = centres[:, -1] = False
-    cv, cu = np.nonzero(centres)
     offs = [(0, 0, -4.0), (-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0)]
+    cv, cu = np.nonzero(centres)
     ok = np.ones(len(cv), dtype=bool)
     for dv, du, _ in offs:
         ok &= domain[cv + dv, cu + du]
     cv, cu = cv[ok], cu[ok]
-    rows, cols, vals = [], [], []
-    rhs = np.zeros(len(cv))
-    rvals = np.nan_to_num(radius)
-    for dv, du, c in offs:
-        flat = (cv + dv) * w + (cu + du)
-        is_u = uid[flat] >= 0
-        rows.append(np.nonzero(is_u)[0])
-        cols.append(uid[flat[is_u]])
-        vals.append(np.full(is_u.sum(), c))
-        rhs[~is_u] -= c * rvals.ravel()[flat[~is_u]]
-    L = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(len(cv), len(uflat)))
-    A = (L.T @ L).tocsc() + sp.identity(len(uflat), format="csc") * 1e-9
-    x = spsolve(A, L.T @ rhs)
-    out.ravel()[uflat] = x
+    lap = sp.csr_matrix((np.concatenate([np.full(len(cv), c) for _, _, c in offs]),
+                         (np.tile(np.arange(len(cv)), len(offs)),
+                          np.concatenate([(cv + dv) * w + (cu + du) for dv, du, _ in offs]))),
+                        shape=(len(cv), h * w))
+    if order == 2:
+        E = lap
+    elif order == 3:
+        row_of = -np.ones(h * w, dtype=np.int64)
+        row_of[cv * w + cu] = np.arange(len(cv))
+        pairs = []
+        for dv, du in ((0, 1), (1, 0)):
+            nv, nu = cv + dv, cu + du
+            inside = (nv < h) & (nu < w)
+            other = np.where(inside, row_of[np.clip(nv, 0, h - 1) * w + np.clip(nu, 0, w - 1)], -1)
+            sel = other >= 0
+            pairs.append((np.arange(len(cv))[sel], other[sel]))
+        a = np.concatenate([p[0] for p in pairs])
+        b = np.concatenate([p[1] for p in pairs])
+        D = sp.csr_matrix((np.concatenate([-np.ones(len(a)), np.ones(len(b))]),
+                           (np.tile(np.arange(len(a)), 2), np.concatenate([a, b]))), shape=(len(a), len(cv)))
+        E = (D @ lap).tocsr()
+    else:
+        raise ValueError(f"fairing order must be 2 or 3, got {order}")
+    uflat = np.flatnonzero(unknown)
+    Eu = E[:, uflat]
+    rhs = -(E @ np.where(known, radius, 0.0).ravel())
+    A = (Eu.T @ Eu).tocsc() + sp.identity(len(uflat), format="csc") * 1e-9
+    out.ravel()[uflat] = spsolve(A, Eu.T @ rhs)
     return out
 
 
@@ -107,7 +120,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     new = full & ~kept
     hole_lab, n_holes = ndimage.label(new)
     hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
-    r = fair_fill(r, new)
+    r = fair_fill(r, new, config.fair_order)
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid

@@ -7,6 +7,13 @@ see it. Because the result is one radius per direction it cannot have doubled la
 the weights fall to zero at every view's border (distance to a missing sample) and at grazing
 incidence, the views blend with no step or crack at the seams. The resampling uses the shared
 renderer (pipeline.render) with the grid as a pinhole image: pixel ↔ (φ, ψ), depth ↔ radius.
+
+The renderer interpolates each view linearly between its samples (1.34 mm apart), which cuts
+every curved feature short by the chord's sag. So each cell's radius is then moved onto a local
+quadric of that view's depth image instead (``resample="quadric"``): a 3×3 fit (nearly
+interpolating, for lip, lid and nostril rims) blended into a 5×5 fit (which also averages the
+noise) wherever the 5×5 fit's residual shows the window is smooth. Cells whose summed confidence
+stays low (every view grazing or at its border) are left to the hole filling (stage 5).
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from pipeline.geometry import Intrinsics, apply
+from pipeline.geometry import Intrinsics, apply, invert
 from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 from pipeline.render import Renderer
 
@@ -43,6 +50,14 @@ class MergeConfig:
     smooth_mm: float = 0.0
     noise_weighting: bool = False  # measured: slightly worse (the local RMS also holds curvature misfit)
     blend: str = "weighted"  # "weighted" (default) | "uniform" (no feathering) | "best" (one view per cell)
+    resample: str = "quadric"  # "quadric" (local quadric of each view's depth) | "linear" (its triangles)
+    fit_small_px: float = 0.5  # Gaussian σ (range px) of the 3×3 quadric fit
+    fit_large_px: float = 1.2  # Gaussian σ (range px) of the 5×5 quadric fit
+    smooth_lo: float = 1.5  # 5×5 fit used fully below this × the view's median 5×5 residual …
+    smooth_hi: float = 2.5  # … and not above this (the 3×3 fit there)
+    fit_max_range_mm: float = 6.0  # no fit over a window whose depths span more (a depth jump)
+    max_correction_mm: float = 1.0  # a quadric may move a cell's radius at most this far
+    min_total_weight: float = 0.3  # cells with less summed confidence are left to the hole filling
 
 
 @dataclass
@@ -116,6 +131,123 @@ def rasterize_on_grid(renderer: Renderer, vertices: F64, faces: NDArray[np.int64
     return radius, np.where(res.tri_id >= 0, val, 0.0), res.tri_id
 
 
+_MONOMIALS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (p, q) of du^p dv^q
+
+
+def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float
+                 ) -> tuple[F64, NDArray[np.bool_], F64]:
+    """Weighted least-squares quadric z(du, dv) = c·(1, du, dv, du², du dv, dv²) of a depth image
+    (H, W, mm, NaN missing) about every pixel, over its (2r+1)² window with Gaussian weights σ (px).
+
+    Returns coefficients (H, W, 6) (mm, px), where a fit exists (the whole window measured and
+    spanning ≤ ``max_range_mm`` of depth), and the window's weighted residual RMS (mm). All sums
+    are correlations of the image with fixed kernels, so the cost does not depend on the window."""
+    valid = np.isfinite(z)
+    vf = valid.astype(np.float64)
+    z0 = np.where(valid, z, 0.0)
+    r = radius_px
+    dv, du = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
+    g = np.exp(-0.5 * (du**2 + dv**2) / sigma_px**2)
+    mom = {(p, q): ndimage.correlate(vf, g * du**p * dv**q, mode="constant")
+           for p in range(5) for q in range(5 - p)}
+    ok = ndimage.minimum_filter(vf, size=2 * r + 1, mode="constant") > 0
+    span = (ndimage.maximum_filter(np.where(valid, z, -np.inf), size=2 * r + 1)
+            - ndimage.minimum_filter(np.where(valid, z, np.inf), size=2 * r + 1))
+    ok &= span <= max_range_mm
+    # depths relative to the window's weighted mean, for a well-conditioned residual
+    s0 = ndimage.correlate(z0, g, mode="constant")
+    zc = s0 / np.maximum(mom[(0, 0)], 1e-12)
+    rhs = np.stack([ndimage.correlate(z0, g * du**p * dv**q, mode="constant") - zc * mom[(p, q)]
+                    for p, q in _MONOMIALS], axis=-1)
+    zz = ndimage.correlate(z0 * z0, g, mode="constant") - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
+    A = np.stack([np.stack([mom[(pa + pb, qa + qb)][ok] for pb, qb in _MONOMIALS], -1)
+                  for pa, qa in _MONOMIALS], -2)
+    c = np.zeros(z.shape + (6,))
+    c[ok] = np.linalg.solve(A, rhs[ok][..., None])[..., 0]
+    res2 = np.zeros(z.shape)
+    res2[ok] = zz[ok] - np.einsum("ni,ni->n", c[ok], rhs[ok])
+    c[..., 0] += zc
+    return c, ok, np.sqrt(np.maximum(res2, 0.0) / np.maximum(mom[(0, 0)], 1e-12))
+
+
+def adaptive_quadrics(z: F64, config: MergeConfig) -> tuple[F64, NDArray[np.bool_]]:
+    """Per-pixel quadric of a depth image: the 3×3 fit blended into the 5×5 fit where the 5×5
+    window is smooth (residual within ``smooth_lo…smooth_hi`` × the image's median residual, which
+    tracks the noise level); an edge-preserving denoise that keeps curvature (a 0.3 mm wrinkle)."""
+    cs, oks, _ = fit_quadrics(z, config.fit_small_px, 1, config.fit_max_range_mm)
+    cl, okl, res = fit_quadrics(z, config.fit_large_px, 2, config.fit_max_range_mm)
+    if not okl.any():
+        return cs, oks
+    med = float(np.median(res[okl]))
+    a = np.clip((config.smooth_hi * med - res) / ((config.smooth_hi - config.smooth_lo) * med + 1e-12), 0.0, 1.0)
+    a = np.where(okl, a, 0.0)[..., None]
+    return a * cl + (1.0 - a) * cs, oks | okl
+
+
+def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64) -> tuple[F64, NDArray[np.bool_]]:
+    """Depth at continuous pixel coordinates (u, v): the four surrounding pixels' quadrics, each
+    evaluated at (u, v), blended bilinearly (a partition of unity, so the result is continuous).
+    Returns the depth and where all four fits exist."""
+    h, w = ok.shape
+    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    out = np.zeros(len(u))
+    good = np.ones(len(u), dtype=bool)
+    for du0 in (0, 1):
+        for dv0 in (0, 1):
+            uu, vv = np.clip(u0 + du0, 0, w - 1), np.clip(v0 + dv0, 0, h - 1)
+            wgt = (1.0 - np.abs(u - uu)).clip(0, 1) * (1.0 - np.abs(v - vv)).clip(0, 1)
+            x, y = u - uu, v - vv
+            c = coef[vv, uu]
+            out += wgt * (c[:, 0] + c[:, 1] * x + c[:, 2] * y + c[:, 3] * x * x + c[:, 4] * x * y + c[:, 5] * y * y)
+            good &= ok[vv, uu]
+    return out, good
+
+
+def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri: NDArray[np.int32],
+                   centre: F64, phi0: float, psi0: float, step: float, config: MergeConfig) -> F64:
+    """Move each covered cell's radius (linear resampling of ``mesh``) onto the view's local quadric.
+
+    The cell's direction gives barycentric coordinates in its triangle (in the (φ, ψ) domain), hence
+    its range-pixel coordinates (u, v). The rasterised point (interpolated in (φ, ψ, r), not along
+    the 3-D chord) has depth z in the scanner; the quadric's depth there differs by Δz along the
+    scanner ray, a displacement D that moves the surface by n·D along its normal n and the cell's
+    radius by n·D / (n·d) along the cell direction d (skipped where the surface is edge-on,
+    |n·d| < 0.2)."""
+    h, w = radius.shape
+    H, W = mesh.points.shape[:2]
+    pts = np.nan_to_num(mesh.points.reshape(-1, 3))
+    R = T_model_from_scanner[:3, :3]
+    phi, psi, _ = to_sphere(apply(T_model_from_scanner, pts), centre)
+    cells = np.flatnonzero(tri.ravel() >= 0)
+    f = mesh.faces[tri.ravel()[cells]]
+    row, col = np.divmod(cells, w)
+    P, S = phi0 + col * step, psi0 - row * step
+    x1, y1 = phi[f[:, 1]] - phi[f[:, 0]], psi[f[:, 1]] - psi[f[:, 0]]
+    x2, y2 = phi[f[:, 2]] - phi[f[:, 0]], psi[f[:, 2]] - psi[f[:, 0]]
+    px, py = P - phi[f[:, 0]], S - psi[f[:, 0]]
+    det = x1 * y2 - x2 * y1
+    det = np.where(np.abs(det) > 1e-18, det, 1e-18)
+    b1, b2 = (px * y2 - x2 * py) / det, (x1 * py - px * y1) / det
+    B = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+    fv, fu = np.divmod(f, W)
+    u, v = np.sum(B * fu, 1), np.sum(B * fv, 1)
+    d = np.stack([np.cos(S) * np.sin(P), np.sin(S), np.cos(S) * np.cos(P)], axis=1)
+    p_s = apply(invert(T_model_from_scanner), centre + radius.ravel()[cells, None] * d)
+    z_s = np.where(p_s[:, 2] > 0, p_s[:, 2], 1.0)
+    coef, ok = adaptive_quadrics(mesh.points[..., 2], config)
+    z_q, good = eval_quadrics(coef, ok, u, v)
+    good &= np.all((B > -0.05) & (B < 1.05), axis=1)  # a degenerate triangle in (φ, ψ): no correction
+    D = (p_s / z_s[:, None] * np.where(good, z_q - z_s, 0.0)[:, None]) @ R.T
+    near = np.rint(v).astype(np.int64).clip(0, H - 1) * W + np.rint(u).astype(np.int64).clip(0, W - 1)
+    n = np.nan_to_num(mesh.normals.reshape(-1, 3)[near]) @ R.T
+    nd = np.sum(n * d, 1)
+    edge_on = np.abs(nd) < 0.2
+    corr = np.where(edge_on, 0.0, np.sum(n * D, 1) / np.where(edge_on, 1.0, nd))
+    out = radius.copy()
+    out.ravel()[cells] += np.clip(corr, -config.max_correction_mm, config.max_correction_mm)
+    return out
+
+
 def grid_frame(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: MergeConfig
                ) -> tuple[F64, float, float, float, int, int, float]:
     """Centre, grid origin, angular step and size covering all views' points."""
@@ -164,6 +296,10 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
             wv = wv / max(float(np.max(wv)), 1e-12) if config.noise_weighting else wv
             rad, wt, tri = rasterize_on_grid(renderer, verts, m.faces, wv.ravel(), centre, phi0, psi0,
                                              step, r_max)
+            if config.resample == "quadric":
+                rad = quadric_radius(m, poses[v], rad, tri, centre, phi0, psi0, step, config)
+            elif config.resample != "linear":
+                raise ValueError(f"merge resample must be quadric or linear, got {config.resample!r}")
             ok = (tri >= 0) & (wt > config.min_weight)
             radii[v] = np.where(ok, rad, np.nan)
             weights[v] = np.where(ok, wt, 0.0)
@@ -185,13 +321,17 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
         fused = np.where(wsum > 0, np.nansum(np.where(W > 0, R, 0.0) * W, axis=0) / wsum, np.nan)
     if config.smooth_mm > 0:
         fused = smooth_radius(fused, wsum, config.smooth_mm / config.spacing_mm)
-    n_views = (W > 0).sum(0)
+    weak = np.isfinite(fused) & (wsum < config.min_total_weight)
+    fused = np.where(weak, np.nan, fused)
+    wsum = np.where(weak, 0.0, wsum)
+    n_views = np.where(weak, 0, (W > 0).sum(0))
     grid = SphereGrid(centre=centre, phi0=phi0, psi0=psi0, step=step, radius=fused, weight=wsum,
                       filled=np.zeros(fused.shape, dtype=bool))
     report = {"grid_shape": [h, w], "spacing_mm": config.spacing_mm, "step_deg": float(np.degrees(step)),
               "cells_measured": int(np.isfinite(fused).sum()),
               "cells_by_view_count": {str(k): int((n_views == k).sum()) for k in range(1, len(meshes) + 1)},
-              "cells_rejected_as_outliers": int((~agree & np.isfinite(R)).sum())}
+              "cells_rejected_as_outliers": int((~agree & np.isfinite(R)).sum()),
+              "cells_below_min_weight": int(weak.sum()), "resample": config.resample}
     return MergeResult(grid=grid, per_view_radius=radii, per_view_weight=weights, report=report)
 
 
