@@ -335,6 +335,98 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     return fig
 
 
+def tsdf_grid(result: ReconResult, K: Any, voxel_mm: float, trunc_mm: float = 3.0, band_mm: float = 3.0,
+              min_weight: float = 0.3) -> tuple[Any, int]:
+    """Volumetric fusion for the method comparison (not used by the pipeline): a projective TSDF of
+    the same spike-corrected views, poses and confidences, on voxels of ``voxel_mm`` in a band of
+    ±``band_mm`` around the pipeline's surface (a dense head-sized volume at 0.5 mm would hold ~10⁸
+    voxels), extracted KinectFusion-style by casting the merge grid's rays through the trilinear
+    TSDF to its zero crossing. Returns a SphereGrid like the merge's (holes not yet filled)."""
+    import dataclasses
+
+    from pipeline.geometry import project_points
+
+    g = result.grid_edit.grid
+    ok = np.isfinite(g.radius)
+    d = g.directions()[ok]
+    r0 = g.radius[ok]
+    ts = np.arange(band_mm, -band_mm - 1e-9, -voxel_mm / 2.0)  # outside → inside
+    samples = g.centre + (r0[:, None] + ts[None])[..., None] * d[:, None]  # (N, S, 3)
+    lo = samples.reshape(-1, 3).min(0) - 2 * voxel_mm
+    dims = np.ceil((samples.reshape(-1, 3).max(0) + 2 * voxel_mm - lo) / voxel_mm).astype(np.int64) + 2
+    corners = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.int64)
+
+    def keys(ijk: np.ndarray) -> np.ndarray:
+        return np.asarray((ijk[..., 0] * dims[1] + ijk[..., 1]) * dims[2] + ijk[..., 2], dtype=np.int64)
+
+    base = np.floor((samples - lo) / voxel_mm).astype(np.int64)
+    vox = np.unique(keys(base.reshape(-1, 1, 3) + corners[None]).ravel())
+    ijk = np.stack([vox // (dims[1] * dims[2]), (vox // dims[2]) % dims[1], vox % dims[2]], axis=1)
+    X = lo + ijk * voxel_mm
+    F = np.zeros(len(X))
+    Wt = np.zeros(len(X))
+    for name, m in result.meshes.items():
+        xs = apply(invert(result.registration.T_final[name]), X)
+        uv = project_points(xs, K)
+        u0, v0 = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        inside = (u0 >= 0) & (v0 >= 0) & (u0 < 199) & (v0 < 199) & (xs[:, 2] > 0)
+        u0, v0 = np.clip(u0, 0, 198), np.clip(v0, 0, 198)
+        fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
+        z = m.points[..., 2]
+        zs = np.stack([z[v0, u0], z[v0, u0 + 1], z[v0 + 1, u0], z[v0 + 1, u0 + 1]], 1)
+        cs = np.stack([m.confidence[v0, u0], m.confidence[v0, u0 + 1], m.confidence[v0 + 1, u0],
+                       m.confidence[v0 + 1, u0 + 1]], 1)
+        bw = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)
+        finite = np.all(np.isfinite(zs), 1)
+        zs = np.where(finite[:, None], zs, 0.0)
+        good = inside & finite & (zs.max(1) - zs.min(1) < 4.0)  # no sample across a depth jump
+        zm = np.sum(bw * zs, 1)
+        sdf = zm - xs[:, 2]
+        good &= sdf > -trunc_mm
+        w = np.where(good, np.sum(bw * cs, 1), 0.0)
+        F += w * np.clip(sdf / trunc_mm, -1.0, 1.0)
+        Wt += w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        F = np.where(Wt > 0, F / Wt, np.nan)
+    # trilinear TSDF and weight at every ray sample
+    pos = (samples - lo) / voxel_mm
+    b0 = np.floor(pos).astype(np.int64)
+    fr = pos - b0
+    Fs = np.zeros(samples.shape[:2])
+    Ws = np.zeros(samples.shape[:2])
+    for c in corners:
+        idx = np.searchsorted(vox, keys(b0 + c))
+        wc = np.prod(np.where(c[None, None] == 1, fr, 1.0 - fr), axis=-1)
+        Fs += wc * F[idx]
+        Ws += wc * Wt[idx]
+    # first + → − crossing going inwards; linear zero between the two samples
+    cross = (Fs[:, :-1] > 0) & (Fs[:, 1:] <= 0)
+    has = cross.any(1)
+    k = np.argmax(cross, 1)
+    f0, f1 = Fs[np.arange(len(k)), k], Fs[np.arange(len(k)), np.minimum(k + 1, len(ts) - 1)]
+    t0 = ts[k] + (ts[np.minimum(k + 1, len(ts) - 1)] - ts[k]) * f0 / np.where(f0 != f1, f0 - f1, 1.0)
+    w0 = Ws[np.arange(len(k)), k]
+    rad = np.full(g.radius.shape, np.nan)
+    wgt = np.zeros(g.radius.shape)
+    keep = has & (w0 >= min_weight)
+    rad[ok] = np.where(keep, r0 + t0, np.nan)
+    wgt[ok] = np.where(keep, w0, 0.0)
+    return dataclasses.replace(g, radius=rad, weight=wgt, filled=np.zeros(rad.shape, dtype=bool)), len(vox)
+
+
+def merge_figures(r: ReconResult, truth: SessionTruth, vertices: np.ndarray, filled: np.ndarray, flat: Any,
+                  wy: float) -> dict[str, Any]:
+    """Face-region accuracy of a merged surface (model-frame vertices, per-vertex filled flag)."""
+    vh = head_frame(r, truth, vertices)
+    face = face_region(truth, vh) & ~filled
+    d = ev.signed_offsets(vh, truth.vertices_head, truth.faces)
+    band = (np.abs(vh[:, 1] - wy) < 0.8) & (np.abs(vh[:, 0]) < 30) & ~filled
+    return {"rms_mm": float(np.sqrt(np.mean(d[face] ** 2))), "p99_mm": float(np.percentile(np.abs(d[face]), 99)),
+            "wrinkle_depth_mm": float(-ev.signed_offsets(vh[band], flat.vertices, flat.faces).mean()),
+            "filled_rms_mm": float(np.sqrt(np.mean(d[filled] ** 2))) if filled.any() else 0.0,
+            "vertices": len(vertices)}
+
+
 def ablation(seed: int, work: Path) -> dict[str, Any]:
     """Measured figures behind the method choices in docs/reconstruction.md (one subject)."""
     import dataclasses
@@ -352,24 +444,41 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     flat = build_head(ident.replace(wrinkle_depth_mm=0.0))
     wy = face_layout(ident).wrinkle_y
     out: dict[str, Any] = {"merge": {}, "registration": {}, "reduction": {}}
+    linear = {"resample": "linear", "min_total_weight": 0.0}
     variants: dict[str, dict[str, Any]] = {
-        "weighted (default)": {}, "uniform weights": {"merge": {"blend": "uniform"}},
-        "best view per cell": {"merge": {"blend": "best"}}, "smoothed 0.5 mm": {"merge": {"smooth_mm": 0.5}},
-        "grid 0.8 mm": {"merge": {"spacing_mm": 0.8}}, "grid 1.3 mm": {"merge": {"spacing_mm": 1.3}},
+        "quadric resampling, weighted, weak cells filled (default)": {},
+        "quadric, weak cells kept": {"merge": {"min_total_weight": 0.0}},
+        "linear resampling, weak cells filled": {"merge": {"resample": "linear"}},
+        "linear, weighted (the previous default)": {"merge": linear},
+        "linear, uniform weights": {"merge": {**linear, "blend": "uniform"}},
+        "linear, best view per cell": {"merge": {**linear, "blend": "best"}},
+        "linear, smoothed 0.5 mm": {"merge": {**linear, "smooth_mm": 0.5}},
+        "quadric, best view per cell": {"merge": {"blend": "best"}},
+        "quadric, 3x3 fit only": {"merge": {"smooth_lo": 0.0, "smooth_hi": 1e-6}},
+        "quadric, 5x5 fit only": {"merge": {"smooth_lo": 1e8, "smooth_hi": 1e9}},
+        "quadric, grid 0.8 mm": {"merge": {"spacing_mm": 0.8}}, "quadric, grid 1.3 mm": {"merge": {"spacing_mm": 1.3}},
+        "quadric, fill fairing order 3": {"edit": {"fair_order": 3}},
     }
     for name, doc in variants.items():
         cfg = config_from_dict({**doc, "report_images": False, "reduction_figures": False})
         t0 = time.perf_counter()
         r = reconstruct(session, work / f"abl{seed}", cfg)
-        fm = r.full_mesh
-        vh = head_frame(r, truth, fm.vertices)
-        face = face_region(truth, vh) & ~fm.filled
-        d = ev.signed_offsets(vh, truth.vertices_head, truth.faces)
-        band = (np.abs(vh[:, 1] - wy) < 0.8) & (np.abs(vh[:, 0]) < 30) & ~fm.filled
-        out["merge"][name] = {"rms_mm": float(np.sqrt(np.mean(d[face] ** 2))),
-                              "p99_mm": float(np.percentile(np.abs(d[face]), 99)),
-                              "wrinkle_depth_mm": float(-ev.signed_offsets(vh[band], flat.vertices, flat.faces).mean()),
-                              "vertices": len(fm.vertices), "seconds": time.perf_counter() - t0}
+        out["merge"][name] = {**merge_figures(r, truth, r.full_mesh.vertices, r.full_mesh.filled, flat, wy),
+                              "merge_s": r.report["times_s"]["merge"], "seconds": time.perf_counter() - t0}
+    # volumetric fusion (TSDF) of the same views, extracted on the same grid and edited the same way
+    from pipeline.recon.edit import edit_grid
+    from pipeline.recon.run import _full_mesh
+
+    r = reconstruct(session, work / f"abl{seed}", config_from_dict({"report_images": False,
+                                                                    "reduction_figures": False}))
+    for vox in (1.0, 0.5):
+        t0 = time.perf_counter()
+        tg, n_vox = tsdf_grid(r, session.calibration.range_intrinsics, vox)
+        t_fuse = time.perf_counter() - t0
+        tm = _full_mesh(edit_grid(tg, ReconConfig().merge.spacing_mm, ReconConfig().edit))
+        out["merge"][f"TSDF, {vox} mm voxels (band ±3 mm)"] = {
+            **merge_figures(r, truth, tm.vertices, tm.filled, flat, wy), "voxels_in_band": n_vox,
+            "fusion_s": t_fuse}
     Tt = true_poses(truth)
     c = np.array([0.0, 0.0, 900.0])
     for name, doc in {"joint, all pairs (default)": {}, "each side view to front only": {"sequential": True}}.items():
