@@ -146,20 +146,24 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float
     vf = valid.astype(np.float64)
     z0 = np.where(valid, z, 0.0)
     r = radius_px
-    dv, du = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
-    g = np.exp(-0.5 * (du**2 + dv**2) / sigma_px**2)
-    mom = {(p, q): ndimage.correlate(vf, g * du**p * dv**q, mode="constant")
-           for p in range(5) for q in range(5 - p)}
+    t = np.arange(-r, r + 1, dtype=np.float64)
+    g1 = np.exp(-0.5 * t**2 / sigma_px**2)
+
+    def corr(img: F64, p: int, q: int) -> F64:
+        """Σ over the window of g · du^p dv^q · img (the Gaussian kernel is separable)."""
+        a = ndimage.correlate1d(img, g1 * t**p, axis=1, mode="constant")
+        return np.asarray(ndimage.correlate1d(a, g1 * t**q, axis=0, mode="constant"))
+
+    mom = {(p, q): corr(vf, p, q) for p in range(5) for q in range(5 - p)}
     ok = ndimage.minimum_filter(vf, size=2 * r + 1, mode="constant") > 0
     span = (ndimage.maximum_filter(np.where(valid, z, -np.inf), size=2 * r + 1)
             - ndimage.minimum_filter(np.where(valid, z, np.inf), size=2 * r + 1))
     ok &= span <= max_range_mm
     # depths relative to the window's weighted mean, for a well-conditioned residual
-    s0 = ndimage.correlate(z0, g, mode="constant")
+    s0 = corr(z0, 0, 0)
     zc = s0 / np.maximum(mom[(0, 0)], 1e-12)
-    rhs = np.stack([ndimage.correlate(z0, g * du**p * dv**q, mode="constant") - zc * mom[(p, q)]
-                    for p, q in _MONOMIALS], axis=-1)
-    zz = ndimage.correlate(z0 * z0, g, mode="constant") - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
+    rhs = np.stack([corr(z0, p, q) - zc * mom[(p, q)] for p, q in _MONOMIALS], axis=-1)
+    zz = corr(z0 * z0, 0, 0) - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
     A = np.stack([np.stack([mom[(pa + pb, qa + qb)][ok] for pb, qb in _MONOMIALS], -1)
                   for pa, qa in _MONOMIALS], -2)
     c = np.zeros(z.shape + (6,))
