@@ -415,14 +415,6 @@ class ImplicitEuler(_Solver):
         # elements already inverted when the step starts (only a prescribed jaw move can do that) may
         # recover; no iteration may invert another one
         exempt = (self.springs.last_ratio <= NEAR_FLAT) & self.springs.tissue
-        if self.max_iterations > 1:
-            # several iterations: the inertial prediction y is the better start when it is admissible
-            z_pred = y.copy()
-            z_pred[~self.free] = kin[~self.free]
-            if not self.springs.inverts(z_pred, exempt):
-                e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
-                if e_p < e:
-                    z, e, g, gs = z_pred, e_p, g_p, gs_p
         g[~self.free] = 0.0
         S, Y = self._pairs
         it = 0
@@ -431,7 +423,7 @@ class ImplicitEuler(_Solver):
                 it -= 1
                 break
             d, slope = self._direction(g)
-            if it > 1 and np.abs(d).max() < self.step_tolerance:
+            if it > 1 and float((d * d).sum(1).max()) < self.step_tolerance**2:
                 it -= 1                                        # what is left to move is negligible
                 break
             found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt)

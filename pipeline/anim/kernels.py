@@ -74,7 +74,11 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         ratio[k] = r
         if do_check and r <= 0.0 and check[k]:
             return np.inf, True
-        if r > LOG_FROM:                # ½ κ|V0| ln²(V/V0) and its r-derivative
+        if r >= 1.0:                    # expansion: ½ κ|V0| (V/V0 − 1)² (ln² would turn concave at e)
+            lr = r - 1.0
+            w += 0.5 * kv[k] * lr * lr
+            dw = kv[k] * lr
+        elif r > LOG_FROM:              # compression: ½ κ|V0| ln²(V/V0), stiffening towards V = 0
             lr = np.log(r)
             w += 0.5 * kv[k] * lr * lr
             dw = kv[k] * lr / r

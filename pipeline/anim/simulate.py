@@ -3,8 +3,9 @@
 Equilibrium is declared only when, for ``hold`` steps in a row, BOTH the fastest node moves slower than
 ``speed_mm_s`` AND the remaining static force imbalance r = F_ela − F_mus (+ contact) is small: the move
 it still asks for, ‖A⁻¹ r‖∞ with A the prefactored rest stiffness, is below ``EQUILIBRIUM_MM``. Speed
-alone is not enough (a quasi-Newton solver can creep slowly with hundreds of mN left). Both figures are
-reported; a run that does not get there within ``max_steps`` is reported as not at equilibrium.
+alone is not enough (a quasi-Newton solver can creep slowly with hundreds of mN left). A run stops at
+equilibrium (``steps`` is then the number of steps it took) or after ``max_steps``; both figures are
+reported either way.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ class RunResult:
 EQUILIBRIUM_MM = 0.1      # largest node move the remaining force may ask for at equilibrium
 
 
-STATIC_ITERATIONS = 8     # quasi-Newton iterations per frame when only the equilibrium matters
+STATIC_ITERATIONS = 4     # quasi-Newton iterations per frame when only the equilibrium matters
+STATIC_STEP_MM = 0.01     # ... fewer once the next iteration would move no node farther than this
 
 
 def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: int = 240,
@@ -46,9 +48,11 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
                        solver: ImplicitEuler | None = None) -> RunResult:
     """Hold the controls from rest (or from ``solver``'s state) until equilibrium or ``max_steps``.
 
-    Without ``solver`` the frame solver runs STATIC_ITERATIONS iterations per 1/60 s step (expression
-    targets); real-time playback (timelines) uses the default of :class:`ImplicitEuler`."""
-    sim = solver or ImplicitEuler(face, FRAME_S, max_iterations=STATIC_ITERATIONS)
+    Without ``solver`` the frame solver runs up to STATIC_ITERATIONS iterations per 1/60 s step
+    (expression targets); real-time playback (timelines) uses the default of :class:`ImplicitEuler`.
+    ``at_rest`` says whether the speed test alone held over the last ``hold`` steps."""
+    sim = solver or ImplicitEuler(face, FRAME_S, max_iterations=STATIC_ITERATIONS,
+                                  step_tolerance_mm=STATIC_STEP_MM)
     sim.set_controls(activations, jaw)
     calm = 0
     still = 0
@@ -66,7 +70,7 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
             corr = sim.static_correction_mm()
         calm = calm + 1 if slow and corr < EQUILIBRIUM_MM else 0
         still = still + 1 if slow else 0
-        if still >= hold:      # at rest: stop, and say whether the force test holds too
+        if calm >= hold:
             break
     corr = sim.static_correction_mm()
     disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())

@@ -1,5 +1,8 @@
 """Animation speed on ONE core: frames per second (1 frame = 1/60 s simulated), ms per step, steps to
-equilibrium, at the paper's size (~7,200 tissue elements) and 4× (~28,800), for both solvers.
+equilibrium, at the paper's size (~7,200 tissue elements) and 4× (~28,800), for the frame-rate solver
+at several iterations per frame, a projective-dynamics-style fixed-matrix iteration, and the paper's
+semi-implicit reference. Equilibrium = speed < 5 mm/s AND ‖A⁻¹r‖∞ < 0.1 mm for 3 frames in a row
+(pipeline.anim.simulate). The load average is printed because the machine is shared.
 
     python tests/benchmarks/bench_animation.py            # prints JSON
 """
@@ -23,7 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from pipeline.anim.dynamics import ImplicitEuler, StepInfo, SymplecticEuler, stable_symplectic_dt  # noqa: E402
 from pipeline.anim.face import build_face  # noqa: E402
 from pipeline.anim.facs import BASIC_EXPRESSIONS, controls_from_aus  # noqa: E402
-from pipeline.anim.simulate import FRAME_S, run_to_equilibrium  # noqa: E402
+from pipeline.anim.simulate import (  # noqa: E402
+    FRAME_S,
+    STATIC_ITERATIONS,
+    STATIC_STEP_MM,
+    run_to_equilibrium,
+)
 from tests.test_anim_fixtures import small_face  # noqa: E402
 
 
@@ -39,10 +47,31 @@ def subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return nv, nf
 
 
-def implicit(face: object, iterations: int, max_steps: int) -> dict[str, object]:
+def _num(v: float, digits: int) -> float | None:
+    """A rounded figure, or None (JSON null) when the run overflowed."""
+    return round(float(v), digits) if np.isfinite(v) else None
+
+
+class FixedMatrixIteration(ImplicitEuler):
+    """Projective-dynamics-style solver: z ← z − A⁻¹∇E with the same prefactored matrix, unit steps,
+    no line search and no curvature history. For quadratic springs this IS projective dynamics' local /
+    global iteration (Liu, Bouaziz & Kavan 2017, Sec. 4); on this model's stiffening springs and volume
+    term it is its closest equivalent, so it shows what dropping the line search and history costs."""
+
+    def _line_search(self, z: np.ndarray, d: np.ndarray, e: float, slope: float, y: np.ndarray,
+                     tether: tuple[np.ndarray, np.ndarray], f_mus: np.ndarray,
+                     exempt: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
+        z_new = z + d
+        e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus)   # no inversion test either
+        return z_new, e_new, g_new, gs_new
+
+
+def implicit(face: object, iterations: int, max_steps: int, step_mm: float = 0.0,
+             solver: type[ImplicitEuler] = ImplicitEuler, history: int = 4) -> dict[str, object]:
     act, jaw = controls_from_aus(BASIC_EXPRESSIONS["happiness"])
     t0 = time.perf_counter()
-    sim = ImplicitEuler(face, FRAME_S, max_iterations=iterations)  # type: ignore[arg-type]
+    sim = solver(face, FRAME_S, max_iterations=iterations, step_tolerance_mm=step_mm,  # type: ignore[arg-type]
+                 history=history)
     factor_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     iters: list[int] = []
@@ -54,24 +83,37 @@ def implicit(face: object, iterations: int, max_steps: int) -> dict[str, object]
         return info
 
     sim.step = counted  # type: ignore[method-assign]
-    res = run_to_equilibrium(face, act, jaw, max_steps=max_steps, solver=sim)  # type: ignore[arg-type]
+    cpu0 = time.process_time()
+    with np.errstate(all="ignore"):       # the fixed-matrix iteration may overflow: reported, not raised
+        res = run_to_equilibrium(face, act, jaw, max_steps=max_steps, solver=sim)  # type: ignore[arg-type]
     wall = time.perf_counter() - t0
+    cpu_ms = 1000.0 * (time.process_time() - cpu0) / res.steps
     ms_step = 1000.0 * wall / res.steps
-    return {"iterations_per_step": iterations, "dt_s": FRAME_S, "factorise_s": round(factor_s, 3),
+    finite = bool(np.all(np.isfinite(res.x)))
+    return {"solver": solver.__name__, "max_iterations_per_step": iterations, "step_tolerance_mm": step_mm,
+            "history": history, "dt_s": FRAME_S, "factorise_s": round(factor_s, 3),
             "ms_per_step": round(ms_step, 2), "fps": round(1000.0 / ms_step, 1),
-            "steps_to_rest": res.steps, "at_rest": res.at_rest, "at_equilibrium": res.at_equilibrium,
-            "final_correction_mm": round(res.correction_mm, 3),
+            # CPU time of this process: what one core costs when other jobs share the machine
+            "cpu_ms_per_step": round(cpu_ms, 2), "fps_by_cpu_time": round(1000.0 / cpu_ms, 1),
+            "steps": res.steps, "at_equilibrium": res.at_equilibrium,
+            "steps_to_equilibrium": res.steps if res.at_equilibrium else None,
+            "wall_s_to_equilibrium": round(wall, 2) if res.at_equilibrium else None,
+            "at_rest_by_speed": res.at_rest,
+            "final_correction_mm": round(res.correction_mm, 3) if finite else None,
             "mean_iterations": round(float(np.mean(iters)), 2) if iters else 0.0,
-            "seconds_to_equilibrium_simulated": round(res.steps * FRAME_S, 3),
-            "final_max_speed_mm_s": round(res.info.max_speed_mm_s, 3),
-            "final_kinetic_energy_uJ": res.info.kinetic_energy_uJ,
-            "final_residual_mN": round(res.info.residual_mN, 1),
-            "final_step_residual_mN": round(res.info.step_residual_mN, 1),
-            "inverted_elements": res.inverted, "max_displacement_mm": round(res.max_displacement_mm, 2)}
+            "seconds_simulated": round(res.steps * FRAME_S, 3), "finite": finite,
+            "final_max_speed_mm_s": _num(res.info.max_speed_mm_s, 3),
+            "final_kinetic_energy_uJ": _num(res.info.kinetic_energy_uJ, 6),
+            "final_residual_mN": _num(res.info.residual_mN, 1),
+            "final_step_residual_mN": _num(res.info.step_residual_mN, 1),
+            "inverted_elements": res.inverted if finite else None,
+            "max_displacement_mm": round(res.max_displacement_mm, 2) if finite else None}
 
 
 def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: tuple[int, ...],
           max_steps: int, reference: bool) -> dict[str, object]:
+    """Frame solver at each of ``iterations`` per frame, then the expression-target configuration of
+    run_to_equilibrium; with ``reference`` also the fixed-matrix iteration and semi-implicit Euler."""
     t0 = time.perf_counter()
     face = build_face(v, f, lm)
     build_s = time.perf_counter() - t0
@@ -80,18 +122,24 @@ def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: t
         "tissue_elements": int(len(face.skin.surface_faces)), "nodes": face.n,
         "springs": int(len(face.skin.springs)), "tetrahedra": int(len(face.skin.tets)),
         "build_s": round(build_s, 3),
-        "implicit": [implicit(face, it, max_steps) for it in iterations]}
+        "load_average_1min_before": round(os.getloadavg()[0], 2),
+        "implicit": [implicit(face, it, max_steps) for it in iterations]
+        + [implicit(face, STATIC_ITERATIONS, max_steps, STATIC_STEP_MM)]}
     if not reference:
+        out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
         return out
+    out["fixed_matrix_pd_style"] = implicit(face, 1, max_steps, solver=FixedMatrixIteration, history=0)
     # reference solver: the paper's semi-implicit Euler needs sub-steps below its stability limit
     dt_ref = stable_symplectic_dt(face)
     ref = SymplecticEuler(face, dt_ref)
     ref.set_controls(act, jaw)
     n_ref = 100
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     for _ in range(n_ref):
         ref.step()
     ms_ref = 1000.0 * (time.perf_counter() - t0) / n_ref
+    cpu_ref = 1000.0 * (time.process_time() - cpu0) / n_ref
     steps_per_frame = int(np.ceil(FRAME_S / dt_ref))
     # the same solver at a frame-sized step diverges
     big = SymplecticEuler(face, FRAME_S)
@@ -105,15 +153,17 @@ def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: t
     out["symplectic_reference"] = {"stable_dt_s": dt_ref, "steps_per_frame": steps_per_frame,
                                    "ms_per_step": round(ms_ref, 3),
                                    "fps": round(1000.0 / (ms_ref * steps_per_frame), 3),
+                                   "cpu_ms_per_step": round(cpu_ref, 3),
                                    "diverges_at_frame_step_after_steps": blew}
+    out["load_average_1min_after"] = round(os.getloadavg()[0], 2)
     return out
 
 
 def main() -> None:
     v, f, lm, _ = small_face(False, 7200)
-    out: dict[str, object] = {"threads": 1, "paper_size": bench(v, f, lm, (1, 3), 240, True)}
+    out: dict[str, object] = {"threads": 1, "paper_size": bench(v, f, lm, (1, 2), 240, True)}
     v4, f4 = subdivide(v, f)
-    out["four_times"] = bench(v4, f4, lm, (1,), 60, False)
+    out["four_times"] = bench(v4, f4, lm, (1,), 150, False)
     print(json.dumps(out, indent=2))
 
 
