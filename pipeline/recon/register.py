@@ -397,8 +397,12 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
         # the landmarks alone (no turntable prior): the paper's registration, reported separately
         M_alone = solve_landmarks(src, dst, conf, config, ~bad, prior_on=False)[0] if config.prior else M
         src, dst = src_k, dst_k
-        # the closed form takes scalar weights: 1 / trace of each covariance
-        K = kabsch(src, dst, 1.0 / np.trace(np.linalg.inv(w), axis1=1, axis2=2) if w.ndim == 3 else w)
+        # the cross-check: the closed form takes scalar weights only (1 / trace of each covariance),
+        # so Powell is run on that same energy to check the solver; the Mahalanobis weights' and the
+        # prior's effect is reported apart
+        w_iso = 1.0 / np.trace(np.linalg.inv(w), axis1=1, axis2=2) if w.ndim == 3 else w
+        K = kabsch(src, dst, w_iso)
+        M_iso = powell_landmarks(src, dst, w_iso)[0] if w.ndim == 3 or config.prior else M
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
         if not info["converged"] or rms > config.max_landmark_rms_mm:
             raise RegistrationError(f"view {v}: landmark registration did not converge (RMS {rms:.2f} mm over "
@@ -409,8 +413,10 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             "per_landmark_mm": {k: float(e) for k, e in zip(common, np.linalg.norm(apply(M, src) - dst, axis=1),
                                                              strict=True)},
             "powell": info,
-            "kabsch_disagreement_deg": rotation_angle_deg(M[:3, :3] @ K[:3, :3].T),
-            "kabsch_disagreement_mm": float(np.linalg.norm(apply(M, c[None]) - apply(K, c[None]))),
+            "kabsch_disagreement_deg": rotation_angle_deg(M_iso[:3, :3] @ K[:3, :3].T),
+            "kabsch_disagreement_mm": float(np.linalg.norm(apply(M_iso, c[None]) - apply(K, c[None]))),
+            "weights_and_prior_vs_kabsch_deg": rotation_angle_deg(M[:3, :3] @ K[:3, :3].T),
+            "weights_and_prior_vs_kabsch_mm": float(np.linalg.norm(apply(M, c[None]) - apply(K, c[None]))),
             "correction_deg": rotation_angle_deg(M[:3, :3]),
             "turntable_prior": bool(config.prior),
             "landmarks_alone_vs_map_deg": rotation_angle_deg(M[:3, :3] @ M_alone[:3, :3].T),
