@@ -53,7 +53,7 @@ class SpikeConfig:
     k_sigma: float = 3.0
     min_mm: float = 0.4
     passes: int = 2
-    irls_iterations: int = 4
+    irls_iterations: int = 3
     ridge: float = 0.1
 
     def __post_init__(self) -> None:
