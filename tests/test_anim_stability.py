@@ -13,7 +13,6 @@ from pipeline.anim.dynamics import ImplicitEuler, Prefactored, Springs, Symplect
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face, build_face
 from pipeline.anim.facs import controls_at, controls_from_aus, parse_timeline
-from pipeline.anim.kernels import LOG_FROM
 from pipeline.anim.simulate import EQUILIBRIUM_MM, FRAME_S, run_to_equilibrium
 from tests.test_anim_fixtures import small_face
 
@@ -100,19 +99,19 @@ def test_timeline_errors_name_the_problem(doc: dict[str, object], message: str) 
 
 def test_elastic_gradient_is_the_derivative_of_the_energy(face: Face) -> None:
     """Central differences of the fused spring + volume energy along random directions, at a state
-    with stretched, compressed and (for unchecked elements) nearly flat tetrahedra."""
+    with stretched and compressed tetrahedra, and at one nearly flat tetrahedron."""
     springs = Springs(face)
     rng = np.random.default_rng(3)
     x = face.skin.rest + rng.normal(0.0, 0.15, face.skin.rest.shape)
     _, g = springs.elastic(x)
     ratio = springs.last_ratio
-    assert (ratio > 1.0).any() and ((ratio < 1.0) & (ratio > LOG_FROM)).any()
+    assert (ratio > 1.0).any() and (ratio < 1.0).any()
     for _ in range(3):
         u = rng.normal(size=x.shape)
         eps = 1e-6
         fd = (springs.elastic(x + eps * u)[0] - springs.elastic(x - eps * u)[0]) / (2 * eps)
         assert fd == pytest.approx(float((g * u).sum()), rel=1e-5)
-    # the volume law alone, on one tetrahedron squeezed below LOG_FROM (quadratic continuation)
+    # one tetrahedron squeezed nearly flat
     t = springs.tets[0]
     y = face.skin.rest.copy()
     apex = y[t[3]] - y[t[0]]
@@ -120,7 +119,7 @@ def test_elastic_gradient_is_the_derivative_of_the_energy(face: Face) -> None:
     normal /= np.linalg.norm(normal)
     y[t[3]] -= 0.97 * float(apex @ normal) * normal
     springs.elastic(y)
-    assert 0.0 < springs.last_ratio[0] < LOG_FROM
+    assert 0.0 < springs.last_ratio[0] < 0.1
     u = np.zeros_like(y)
     u[t[3]] = normal
     fd = (springs.elastic(y + 1e-6 * u)[0] - springs.elastic(y - 1e-6 * u)[0]) / 2e-6

@@ -15,7 +15,10 @@ Solvers (time step h, s):
   for real-time simulation of hyperelastic materials"), with backtracking line search on E: every
   iteration decreases the energy, so it cannot blow up at frame-sized steps. A step starts from the
   current positions with the previous step's last evaluation reused (one evaluation and one solve
-  per iteration when the first trial is accepted).
+  per iteration when the first trial is accepted). With one iteration per frame the curvature pairs
+  are kept from frame to frame, so the frames together converge like one long L-BFGS run.
+The inner loops (spring + volume energy and gradient, the LDLᵀ solves, the skull tests) are compiled
+in :mod:`pipeline.anim.kernels`; a volume-only inversion test precedes every line-search evaluation.
 After each step nodes inside the skull are pulled back along their path and their velocity is zeroed;
 they become contact nodes, and the next step's search directions have no into-bone component there
 (an active set: without it the solver pushed the same nodes in every frame, a limit cycle).
@@ -75,7 +78,8 @@ class Springs:
         self.tk = face.attach_k
         self.tkn = face.attach_kn
         # Volume term (Lee, Terzopoulos & Waters 1995 keep tissue volume too): per tetrahedron
-        # ½ κ V0 ln²(V/V0), a barrier that is infinite at zero volume, so no accepted step inverts.
+        # ½ κ|V0| (V/V0 − 1)²; a trial that would invert a tissue tetrahedron gets infinite energy, so
+        # no accepted step inverts one.
         V0 = tet_volumes(s.rest, s.tets)
         keep = DEGENERATE_FRACTION * np.median(np.abs(V0)) < V0   # slivers and folds at rest: skipped
         t = s.tets[keep]
@@ -316,8 +320,8 @@ class ImplicitEuler(_Solver):
         self.tolerance = tolerance_mN
         self.step_tolerance = step_tolerance_mm
         self.history = history
-        # L-BFGS curvature pairs (s, y), kept from step to step: the elastic Hessian changes little
-        # between frames and the inertia term not at all, so one iteration per frame can use them
+        # L-BFGS curvature pairs (s, y); with one iteration per frame they are kept from step to step
+        # (the elastic Hessian changes little between frames, the inertia term not at all)
         self._pairs: tuple[list[F64], list[F64]] = ([], [])
         self.static_residual = np.zeros_like(self.x)
         # elastic energy, gradient and V/V0 at self.x (valid while self.x is unchanged)
@@ -415,6 +419,17 @@ class ImplicitEuler(_Solver):
         # elements already inverted when the step starts (only a prescribed jaw move can do that) may
         # recover; no iteration may invert another one
         exempt = (self.springs.last_ratio <= NEAR_FLAT) & self.springs.tissue
+        if self.max_iterations > 1:
+            # several iterations: the inertial prediction y is the better start when it is admissible,
+            # and each step builds its own curvature pairs (kept pairs made the 8-iteration runs
+            # oscillate on the mirrored random-activation test face)
+            self._pairs = ([], [])
+            z_pred = y.copy()
+            z_pred[~self.free] = kin[~self.free]
+            if not self.springs.inverts(z_pred, exempt):
+                e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
+                if np.isfinite(e_p):
+                    z, e, g, gs = z_pred, e_p, g_p, gs_p
         g[~self.free] = 0.0
         S, Y = self._pairs
         it = 0

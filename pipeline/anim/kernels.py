@@ -19,10 +19,6 @@ I64 = NDArray[np.int64]
 I32 = NDArray[np.int32]
 BOOL = NDArray[np.bool_]
 
-LOG_FROM = 0.1     # V/V0 below which the volume energy continues quadratically (C², finite at V = 0)
-_LN = float(np.log(LOG_FROM))
-_W0, _W1, _W2 = 0.5 * _LN * _LN, _LN / LOG_FROM, (1.0 - _LN) / LOG_FROM**2   # ½ln²r and its derivatives
-
 
 @njit(cache=True, nogil=True)
 def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
@@ -74,19 +70,9 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         ratio[k] = r
         if do_check and r <= 0.0 and check[k]:
             return np.inf, True
-        if r >= 1.0:                    # expansion: ½ κ|V0| (V/V0 − 1)² (ln² would turn concave at e)
-            lr = r - 1.0
-            w += 0.5 * kv[k] * lr * lr
-            dw = kv[k] * lr
-        elif r > LOG_FROM:              # compression: ½ κ|V0| ln²(V/V0), stiffening towards V = 0
-            lr = np.log(r)
-            w += 0.5 * kv[k] * lr * lr
-            dw = kv[k] * lr / r
-        else:                           # its quadratic continuation below LOG_FROM (finite at 0)
-            dr = r - LOG_FROM
-            w += kv[k] * (_W0 + _W1 * dr + 0.5 * _W2 * dr * dr)
-            dw = kv[k] * (_W1 + _W2 * dr)
-        s_ = dw / six_v0
+        lr = r - 1.0                    # ½ κ|V0| (V/V0 − 1)²
+        w += 0.5 * kv[k] * lr * lr
+        s_ = kv[k] * lr / six_v0
         g[b, 0] += s_ * c23x
         g[b, 1] += s_ * c23y
         g[b, 2] += s_ * c23z

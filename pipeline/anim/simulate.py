@@ -39,7 +39,7 @@ class RunResult:
 EQUILIBRIUM_MM = 0.1      # largest node move the remaining force may ask for at equilibrium
 
 
-STATIC_ITERATIONS = 4     # quasi-Newton iterations per frame when only the equilibrium matters
+STATIC_ITERATIONS = 8     # quasi-Newton iterations per frame when only the equilibrium matters
 STATIC_STEP_MM = 0.01     # ... fewer once the next iteration would move no node farther than this
 
 
