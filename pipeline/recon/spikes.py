@@ -7,7 +7,8 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
 
 - the surface is a leave-one-out quadratic fitted to the 5×5 neighbours that exist (neighbours
   across a depth jump excluded), so an edge sample with a one-sided neighbourhood is fitted from
-  the side that is there; it is iteratively reweighted (Tukey biweight) so that neighbouring
+  the side that is there (a small ridge on the quadratic terms makes such a window fit a plane
+  rather than extrapolate an undetermined curvature); it is iteratively reweighted (Tukey biweight) so that neighbouring
   spikes — they come in runs along an edge — get no weight, and refitted with the samples already
   flagged left out;
 - a sample is a spike when it lies in *front* of that surface by more than
@@ -55,12 +56,6 @@ class SpikeConfig:
     passes: int = 2
     irls_iterations: int = 3
     ridge: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.radius_px < 1 or self.passes < 1 or self.irls_iterations < 1:
-            raise ValueError("spikes: radius_px, passes and irls_iterations must be at least 1")
-        if self.k_sigma <= 0 or self.min_mm <= 0 or self.jump_mm <= 0:
-            raise ValueError("spikes: k_sigma, min_mm and jump_mm must be positive")
 
 
 @dataclass
