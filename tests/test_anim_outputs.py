@@ -1,12 +1,19 @@
 """station animate outputs: a valid glTF 2.0 binary with texture, morph targets and animation, renders,
-an APNG of the dynamics, a complete summary; clear errors for bad input."""
+an APNG of the dynamics, a complete summary; clear errors for bad input.
+
+The GLB is also checked by the Khronos glTF-Validator and loaded by three.js GLTFLoader (what web
+viewers use) in node, when ``node`` and the npm packages are installed under .venv/node (.ci/setup
+does that); without them those two tests are skipped."""
 
 from __future__ import annotations
 
 import json
+import shutil
 import struct
+import subprocess
 import zlib
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -16,6 +23,79 @@ from pipeline.anim.animate import animate_model
 from pipeline.gltf import accessor_array, read_glb
 from station.cli import main
 from tests.test_anim_fixtures import save_test_model
+
+NODE_MODULES = Path(__file__).resolve().parents[1] / ".venv" / "node" / "node_modules"
+
+VALIDATE_JS = """
+const fs = require('fs');
+const v = require(process.argv[1] + '/gltf-validator');
+v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])), {maxIssues: 200, writeTimestamp: false})
+  .then((r) => console.log(JSON.stringify(r)), (e) => { console.error(String(e)); process.exit(1); });
+"""
+
+# node has no image decoder: createImageBitmap is replaced by a stand-in that reads the PNG size (IHDR)
+THREE_JS = """
+import { readFileSync } from 'node:fs';
+import { pathToFileURL } from 'node:url';
+const [modules, file] = process.argv.slice(2);
+globalThis.self = globalThis;
+globalThis.createImageBitmap = async (blob) => {
+  const b = new DataView(await blob.arrayBuffer());
+  return { width: b.getUint32(16), height: b.getUint32(20), close() {} };
+};
+const { GLTFLoader } = await import(pathToFileURL(modules + '/three/examples/jsm/loaders/GLTFLoader.js').href);
+const data = readFileSync(file);
+new GLTFLoader().parse(data.buffer.slice(data.byteOffset, data.byteOffset + data.byteLength), '', (gltf) => {
+  const meshes = [];
+  gltf.scene.traverse((o) => {
+    if (!o.isMesh) return;
+    const g = o.geometry;
+    const map = o.material.map;
+    meshes.push({ vertices: g.attributes.position.count, triangles: g.index.count / 3,
+      morph_targets: (g.morphAttributes.position || []).length,
+      target_names: Object.keys(o.morphTargetDictionary || {}),
+      texture: map && map.image ? [map.image.width, map.image.height] : null,
+      world_scale: o.getWorldScale(o.position.clone()).toArray() });
+  });
+  const animations = gltf.animations.map((a) => ({ name: a.name, duration: a.duration,
+    tracks: a.tracks.map((t) => ({ name: t.name, keys: t.times.length, values: t.values.length })) }));
+  console.log(JSON.stringify({ meshes, animations }));
+}, (err) => { console.error(String(err)); process.exit(1); });
+"""
+
+
+def _node(package: str) -> str:
+    node = shutil.which("node")
+    if node is None or not (NODE_MODULES / package).is_dir():
+        pytest.skip(f"node or the npm package {package} is not installed (bash .ci/setup installs it)")
+    return node
+
+
+def khronos_validate(glb: Path) -> dict[str, Any]:
+    """The Khronos glTF-Validator's report (dict) on ``glb``; skips the test without node/validator."""
+    node = _node("gltf-validator")
+    out = subprocess.run([node, "-e", VALIDATE_JS, str(NODE_MODULES), str(glb)], capture_output=True,
+                         text=True, timeout=60, check=True)
+    report: dict[str, Any] = json.loads(out.stdout)
+    return report
+
+
+def three_js_load(glb: Path, tmp: Path) -> dict[str, Any]:
+    """What three.js GLTFLoader makes of ``glb`` (meshes, morph targets, texture, animations)."""
+    node = _node("three")
+    script = tmp / "three_load.mjs"
+    script.write_text(THREE_JS)
+    out = subprocess.run([node, str(script), str(NODE_MODULES), str(glb)], capture_output=True, text=True,
+                         timeout=60, check=True)
+    loaded: dict[str, Any] = json.loads(out.stdout)
+    return loaded
+
+
+def assert_valid_gltf(report: dict[str, Any]) -> None:
+    """No error and no warning from the validator (infos and hints are listed in the message)."""
+    issues = report["issues"]
+    listed = [f"{m['code']} ({m['severity']}) {m.get('pointer', '')}: {m['message']}" for m in issues["messages"]]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, "\n".join(listed)
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +151,34 @@ def test_glb_is_valid_gltf2_with_texture_targets_and_animation(result: tuple[Pat
     view = doc["bufferViews"][img["bufferView"]]
     png = binchunk[view["byteOffset"]: view["byteOffset"] + view["byteLength"]]
     assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR) is not None
+
+
+@pytest.mark.slow
+def test_glb_passes_the_khronos_validator(result: tuple[Path, dict[str, object]]) -> None:
+    root, _ = result
+    report = khronos_validate(root / "out" / "face_animated.glb")
+    assert_valid_gltf(report)
+    info = report["info"]
+    assert info["version"] == "2.0" and info["animationCount"] == 1 and info["materialCount"] == 1
+    assert info["hasMorphTargets"] and info["hasTextures"]
+
+
+@pytest.mark.slow
+def test_glb_loads_in_three_js(result: tuple[Path, dict[str, object]], tmp_path: Path) -> None:
+    root, summary = result
+    doc, _ = read_glb((root / "out" / "face_animated.glb").read_bytes())
+    got = three_js_load(root / "out" / "face_animated.glb", tmp_path)
+    (mesh,) = got["meshes"]
+    prim = doc["meshes"][0]["primitives"][0]
+    assert mesh["vertices"] == doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+    assert mesh["target_names"] == doc["meshes"][0]["extras"]["targetNames"]
+    assert mesh["morph_targets"] == len(prim["targets"]) and mesh["texture"] is not None
+    assert mesh["world_scale"] == pytest.approx([0.001] * 3)
+    (anim,) = got["animations"]
+    (track,) = anim["tracks"]
+    assert track["name"].endswith(".morphTargetInfluences")
+    assert track["values"] == track["keys"] * mesh["morph_targets"]
+    assert anim["duration"] == pytest.approx(summary["timeline"]["duration_s"], abs=0.05)  # type: ignore[index]
 
 
 @pytest.mark.slow

@@ -57,15 +57,17 @@ def simulation_mesh(vertices: F64, faces: I64, target_triangles: int | None) -> 
     # reduce_mesh aims at a vertex count; with the border and the topology kept, 2V - F is nearly
     # invariant (Euler), so the vertex target for the wanted triangle count follows from the input,
     # corrected by what the decimation actually gave (held borders make it miss by a few per cent).
+    # The reconstruction's Hausdorff-bounded repair (max_error_mm) is off: a simulation mesh is meant to
+    # be coarse, and the render mesh keeps the full detail through the embedding.
     n_used = len(np.unique(wf))
     v_target = 0.5 * (target_triangles + 2 * n_used - len(wf))
-    red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used))
+    red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used, max_error_mm=0.0))
     for _ in range(3):
         miss = len(red.faces) - target_triangles
         if abs(miss) <= 0.02 * target_triangles:
             break
         v_target -= 0.5 * miss
-        red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used))
+        red = reduce_mesh(wv, wf, ReduceConfig(reduction=1.0 - v_target / n_used, max_error_mm=0.0))
     return red.vertices, red.faces
 
 

@@ -44,6 +44,9 @@ class FaceConfig:
     attach_gap_mm: float = 6.0          # hypodermal nodes within this of bone are tethered
     volume_factor: float = 3.0          # κ / E per slab: bulk-like term of a nearly incompressible tissue
     slit_factor: float = 1e-4           # stiffness left on springs across the lip line (mouth can open)
+    nasal_kpa_per_mm: float = 1.0       # tether of the nasal base to the nasal spine / piriform rim
+    lower_lip_kpa_per_mm: float = 0.5   # tether of the lower lip to the mandible (mucosa, frenulum)
+    nasal_base_mm: float = 13.0         # radius of the nasal base around the subnasale (alar bases: 0.8×)
 
 
 @dataclass
@@ -198,20 +201,30 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     w_v = np.round(ramp * 8.0) / 8.0
     jaw_weight = np.tile(w_v, 3)
 
-    # Kinematic nodes follow the bone (the jaw where it carries them): the mesh border and tight
-    # folds such as the nostril cavities, thin slivers that would only jitter. The lip line is a fold
-    # too, but the lips must move.
-    on_line = in_w & (np.abs(local[:, 1] - line_y) < 4.0 * frame.scale)
-    fixed_v = skin.boundary | (skin.fold & ~on_line)
+    # Kinematic nodes follow the bone (the jaw where it carries them): the mesh border only. Tight
+    # folds (nostrils, lip corners) were repaired in the inner layers (skin.repair_folds) and move
+    # freely, so no region a muscle pulls on is held.
+    fixed_v = skin.boundary.copy()
     kinematic = np.tile(fixed_v, 3)
 
-    # Every free hypodermal node is tethered: held to bone where bone is near (and the lower lip to
-    # the mandible, through the orbicularis and the labial mucosa, so the mouth opens with the jaw),
-    # sliding on deep tissue elsewhere, always supported along the normal.
+    # Every free hypodermal node is tethered: held to bone where bone is near (and the lips, between
+    # the corners, to the maxilla and the mandible through the orbicularis and the labial mucosa and
+    # frenula, so the mouth opens with the jaw), sliding on deep tissue elsewhere, always supported
+    # along the normal.
     held = (over_bone & ~mobile) | (in_mouth & (w_v > 0))
+    # The nasal base (columella, alar bases) sits on the septal and alar cartilages, which are fixed
+    # to the anterior nasal spine and the piriform rim: held firmly, the upper lip hangs from it.
+    r_nose = cfg.nasal_base_mm * frame.scale
+    nasal = np.linalg.norm(local - lm_local["subnasale"], axis=1) < r_nose
+    for side in ("right", "left"):
+        nasal |= np.linalg.norm(local - lm_local[f"{side}_alar"], axis=1) < 0.8 * r_nose
     tv = np.nonzero(~fixed_v)[0]
     area = skin.vertex_area[tv]
     attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
+    attach_k = np.where(nasal[tv], cfg.nasal_kpa_per_mm * area, attach_k)
+    lower_lip = (in_mouth & in_w & (w_v > 0))[tv]
+    attach_k = np.where(lower_lip, cfg.lower_lip_kpa_per_mm * area, attach_k)
+    held |= nasal
     attach_kn = np.where(in_lids[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
     attach_kn = np.maximum(attach_kn, attach_k)
     attach_node = tv + 2 * nv

@@ -25,9 +25,13 @@ I64 = NDArray[np.int64]
 
 LAYER, CONNECTING, CROSSED = 0, 1, 2
 DENSITY_KG_MM3 = 1.1e-6     # soft tissue, 1100 kg/m³ (Duck 1990)
-MASS_FLOOR_FRACTION = 0.2
+MASS_FLOOR_FRACTION = 0.2   # node mass floor, fraction of the median node mass
+REPAIRED_MASS_FLOOR = 1.0   # the same at the repaired folds (see build_skin)
+REPAIRED_DAMPING = 10.0     # damping factor of the thin repaired tissue at folds (see build_skin)
 NORMAL_SMOOTHING = 8        # neighbour-averaging passes of the tracing normals
 MIN_DEPTH_MM = 1.0          # thinnest tissue kept where the surface curves tightly
+REPAIR_PASSES = 30          # fold repair passes (smoothing, thinning, tilting the tracing direction)
+REPAIR_SMOOTH_PASSES = 3    # passes a folded vertex is smoothed before it is thinned
 
 
 @dataclass(frozen=True)
@@ -62,7 +66,7 @@ class Skin:
     rest_sign: F64          # (T,) sign of each tetrahedron's rest volume (+1 except at tight folds)
     vertex_area: F64        # (nv,) mm², one third of the adjacent triangle areas
     boundary: NDArray[np.bool_]  # (nv,) vertex lies on the open mesh border
-    fold: NDArray[np.bool_]      # (nv,) vertex in a tight fold (e.g. nostril) where the tissue was thinned
+    fold: NDArray[np.bool_]      # (nv,) vertex at a tight fold whose inner layers were repaired (repair_folds)
     a: float
 
 
@@ -102,8 +106,7 @@ def smooth_normals(n: F64, edges: I64, iterations: int = NORMAL_SMOOTHING) -> F6
     """Average unit normals over mesh neighbours: the inward tracing then stays smooth across grooves
     (lip line, nostrils), so offset layers do not form slivers there."""
     nv = len(n)
-    W = sp.csr_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
-                      shape=(nv, nv))
+    W = _adjacency(edges, nv)
     out = n.copy()
     for _ in range(iterations):
         out = out + W @ out
@@ -143,9 +146,13 @@ def prism_tets(f: I64, nv: int) -> I64:
     return np.concatenate(tets)
 
 
-def _fold_vertices(rest: F64, f: I64, nv: int) -> NDArray[np.bool_]:
-    """Vertices of prisms whose inner triangle has turned against the outer one (split independent)."""
-    bad = np.zeros(nv, dtype=bool)
+def _fold_faces(rest: F64, f: I64, tets: I64) -> NDArray[np.bool_]:
+    """Triangles (M,) whose prism (either slab) is folded at rest: its inner triangle turned against
+    the outer one (more than ~84°), an inner node not below the outer triangle's plane, or one of its
+    tetrahedra (prism_tets order) not positive."""
+    nv = len(rest) // 3
+    m = len(f)
+    bad: NDArray[np.bool_] = np.asarray((tet_volumes(rest, tets).reshape(2, 6, m) <= 0).any(axis=(0, 1)))
     for lo in (1, 2):
         o = rest[f + (lo - 1) * nv]
         i = rest[f + lo * nv]
@@ -153,8 +160,55 @@ def _fold_vertices(rest: F64, f: I64, nv: int) -> NDArray[np.bool_]:
         ni = np.cross(i[:, 1] - i[:, 0], i[:, 2] - i[:, 0])
         turned = (no * ni).sum(1) <= 0.1 * np.linalg.norm(no, axis=1) * np.linalg.norm(ni, axis=1)
         below = (((o - i) * no[:, None, :]).sum(2) > 0).all(1)
-        bad[np.unique(f[turned | ~below])] = True
+        bad |= turned | ~below
     return bad
+
+
+def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
+                 cutis_mm: float) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """Make every prism positive where the surface folds tightly (nostril rims, lip corners, tragus).
+
+    There the inward offset along the smoothed normals turns prisms inside out. Each pass finds the
+    folded prisms (:func:`_fold_faces`) and changes only their vertices' inner layers: the first
+    REPAIR_SMOOTH_PASSES times a vertex is hit its offset (direction × depth) is moved halfway to its
+    neighbours' mean (Laplacian smoothing of the inner layers, which removes the skew); after that its
+    tissue is thinned (halved per pass, down to MIN_DEPTH_MM); at that depth the tracing direction
+    is tilted towards the inward normals of its folded triangles (where a thin flap's two sides
+    averaged the smoothed normal out). The epidermis stays exactly where it was scanned and no node is
+    pinned: the repaired tissue moves like any other. Mirror-symmetric meshes stay symmetric.
+
+    v (nv, 3) mm, f (M, 3), edges (E, 2), inward unit directions (nv, 3), depth (nv,) mm. Returns the
+    inward unit directions and depths (mm) of the repaired inner layers and which vertices changed."""
+    nv = len(v)
+    tets = prism_tets(f, nv)
+    off = inward * depth[:, None]
+    hits = np.zeros(nv, dtype=np.int64)
+    W = _adjacency(edges, nv)
+    deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-12)[:, None]
+    for _ in range(REPAIR_PASSES):
+        d = np.linalg.norm(off, axis=1)
+        bad = _fold_faces(_layers(v, -off / d[:, None], d, cutis_mm), f, tets)
+        if not bad.any():
+            break
+        verts = np.unique(f[bad])
+        hits[verts] += 1
+        smooth = verts[hits[verts] <= REPAIR_SMOOTH_PASSES]
+        off[smooth] = 0.5 * off[smooth] + 0.5 * ((W @ off) / deg[:, None])[smooth]
+        ds = np.linalg.norm(off[smooth], axis=1)
+        off[smooth] *= (np.maximum(ds, MIN_DEPTH_MM) / np.maximum(ds, 1e-9))[:, None]
+        late = verts[hits[verts] > REPAIR_SMOOTH_PASSES]
+        thin = late[d[late] > MIN_DEPTH_MM]
+        off[thin] *= (np.maximum(0.5 * d[thin], MIN_DEPTH_MM) / d[thin])[:, None]
+        tilt = late[d[late] <= MIN_DEPTH_MM]
+        pull = np.zeros_like(off)
+        for c in range(3):
+            np.add.at(pull, f[bad, c], -fn[bad])
+        u = off[tilt] / d[tilt, None] + pull[tilt] / np.linalg.norm(pull[tilt], axis=1)[:, None]
+        off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
+    d = np.linalg.norm(off, axis=1)
+    return off / d[:, None], d, hits > 0
 
 
 def tet_volumes(x: F64, tets: I64) -> F64:
@@ -163,10 +217,16 @@ def tet_volumes(x: F64, tets: I64) -> F64:
     return np.einsum("ij,ij->i", np.cross(x[tets[:, 1]] - p0, x[tets[:, 2]] - p0), x[tets[:, 3]] - p0) / 6.0
 
 
-def _layers(v: F64, n: F64, depth: F64, cutis_mm: float, tets: I64) -> tuple[F64, F64]:
+def _layers(v: F64, n: F64, depth: F64, cutis_mm: float) -> F64:
+    """Rest nodes (3 nv, 3) of the three layers traced along ``-n`` (outward n) to ``depth`` mm."""
     cutis = np.minimum(cutis_mm, 0.4 * depth)
-    rest = np.concatenate([v, v - n * cutis[:, None], v - n * depth[:, None]])
-    return rest, tet_volumes(rest, tets)
+    return np.concatenate([v, v - n * cutis[:, None], v - n * depth[:, None]])
+
+
+def _adjacency(edges: I64, nv: int) -> sp.csr_matrix:
+    """Symmetric 0/1 vertex adjacency (nv, nv) of the mesh edges."""
+    return sp.csr_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                         shape=(nv, nv))
 
 
 def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], params: SkinParams) -> Skin:
@@ -188,17 +248,9 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     depth = np.asarray(depth_fn(v, n), dtype=np.float64)
     depth = np.maximum(safe_depth(v, n, edges, depth), MIN_DEPTH_MM)
     tets = prism_tets(f, nv)
-    # Where the surface folds tightly (e.g. nostril cavities) an inward offset turns prisms inside
-    # out: thin the tissue there until the prisms are positive or the depth is 1/16 of the table.
-    rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
-    fold = np.zeros(nv, dtype=bool)
-    for _ in range(4):
-        verts = np.nonzero(_fold_vertices(rest, f, nv))[0]
-        if not len(verts):
-            break
-        fold[verts] = True
-        depth[verts] = np.maximum(0.5 * depth[verts], MIN_DEPTH_MM)
-        rest, vol = _layers(v, n, depth, params.cutis_mm, tets)
+    inward, depth, repaired = repair_folds(v, f, edges, -n, depth, params.cutis_mm)
+    rest = _layers(v, -inward, depth, params.cutis_mm)
+    vol = tet_volumes(rest, tets)
     rest_sign = np.sign(vol)
     if (rest_sign <= 0).mean() > 0.02:
         raise AnimationError(f"{int((rest_sign <= 0).sum())} of {len(tets)} tissue elements are inverted at "
@@ -243,11 +295,17 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     node_vol = np.zeros(3 * nv)
     for k in range(4):
         np.add.at(node_vol, tets[:, k], np.abs(vol) / 8.0)         # two splits: each counts half
-    # Nodes of slivers at tight folds (nostrils) would carry almost no mass and stiffness and jitter;
-    # a floor of a fifth of the median node mass changes the total by well under 1 %.
+    # Nodes of slivers would carry almost no mass and jitter; a floor of a fifth of the median node
+    # mass changes the total by well under 1 %. The thin repaired tissue at folds (nostril rims) is
+    # stiff for its volume: its nodes get at least the median mass and ten times the damping, which
+    # keeps the frame step well conditioned and lets them settle (mass and damping do not change any
+    # equilibrium, only how it is reached; without them nostril nodes kept creeping and broke the
+    # mirror symmetry of the test face by 0.28 mm).
     mass = DENSITY_KG_MM3 * node_vol
-    mass = np.maximum(mass, MASS_FLOOR_FRACTION * np.median(mass))
+    med = np.median(mass)
+    mass = np.maximum(mass, np.where(np.tile(repaired, 3), REPAIRED_MASS_FLOOR, MASS_FLOOR_FRACTION) * med)
     damping = np.repeat(np.asarray(params.damping_per_s, dtype=np.float64), nv)
+    damping[np.tile(repaired, 3)] *= REPAIRED_DAMPING
     return Skin(nv, f, weld, rest, n, depth, springs, np.concatenate(K), rest_len, np.concatenate(k0),
-                mass, damping, tets, rest_sign, varea, boundary, fold, params.nonlinearity_a)
+                mass, damping, tets, rest_sign, varea, boundary, repaired, params.nonlinearity_a)
 
