@@ -93,3 +93,17 @@ def test_fairing_orders_reproduce_what_they_should() -> None:
     for order in (2, 3):
         filled = fair_fill(np.where(hole, np.nan, r), hole, order)
         np.testing.assert_allclose(filled[hole], r[hole], atol=1e-5)
+
+
+def test_fill_leans_on_weak_measurements() -> None:
+    i, j = np.mgrid[0:30, 0:30].astype(np.float64)
+    r = 100.0 + 0.5 * np.exp(-((i - 15) ** 2 + (j - 15) ** 2) / 20.0)  # a bump the ring cannot predict
+    hole = (i - 15) ** 2 + (j - 15) ** 2 < 36
+    weak = np.where(hole & ((i + j) % 2 == 0), r, np.nan)  # weak data on half the hole's cells
+    plain = fair_fill(np.where(hole, np.nan, r), hole)
+    soft = fair_fill(np.where(hole, np.nan, r), hole, 2, weak, np.full(r.shape, 3.0))
+    err_plain = np.sqrt(np.mean((plain[hole] - r[hole]) ** 2))
+    err_soft = np.sqrt(np.mean((soft[hole] - r[hole]) ** 2))
+    assert err_soft < 0.3 * err_plain
+    np.testing.assert_allclose(fair_fill(np.where(hole, np.nan, r), hole, 2, weak, np.zeros(r.shape))[hole],
+                               plain[hole], atol=1e-6)

@@ -6,7 +6,9 @@
   (grid triangles in the (φ, ψ) domain, so no new triangle can overlap another there; each new
   triangle is also checked in 3-D to face outwards) and the new radii are faired by minimising the
   squared Laplacian (thin-plate energy) with the measured ring around the hole held fixed, so
-  a patch continues the surrounding curvature.
+  a patch continues the surrounding curvature. Cells the merge left out for too little confidence
+  (``SphereGrid.weak_radius``) are unknowns of the patch too, but held to their fused radius by a
+  data term weighted by their confidence: the patch follows weak evidence and smooths its noise.
 """
 
 from __future__ import annotations
@@ -28,12 +30,15 @@ F64 = NDArray[np.float64]
 @dataclass(frozen=True)
 class EditConfig:
     """min_island_mm2: components smaller than this area are removed; gap_mm: gaps up to about twice
-    this wide are bridged; max_hole_mm2: larger holes are reported but still filled."""
+    this wide are bridged; max_hole_mm2: larger holes are reported but still filled; fair_order:
+    2 = thin plate, 3 = Σ|∇Δr|² (measured worse); weak_data_weight: data-term weight per unit of
+    summed confidence for weak cells inside a hole (0 = ignore them)."""
 
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
+    weak_data_weight: float = 3.0  # × summed confidence: how firmly a patch follows weak measurements
 
 
 @dataclass
@@ -47,11 +52,13 @@ def _disk(radius: int) -> NDArray[np.bool_]:
     return np.asarray(x * x + y * y <= radius * radius)
 
 
-def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2) -> F64:
+def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radius: F64 | None = None,
+              soft_weight: F64 | None = None) -> F64:
     """Fill ``unknown`` cells of ``radius`` minimising the discrete fairing energy with all other
     finite cells fixed: order 2 = Σ(Δr)² (thin plate, 5-point Laplacian), order 3 = Σ|∇Δr|² (a patch
-    whose curvature also continues the rim's). Returns a copy; unknown cells with no finite
-    neighbourhood stay NaN."""
+    whose curvature also continues the rim's). Unknown cells with a finite ``soft_radius`` add
+    soft_weight · (r − soft_radius)² (weak measurements the patch leans on). Returns a copy; unknown
+    cells with no finite neighbourhood stay NaN."""
     out = radius.copy()
     if not unknown.any():
         return out
@@ -95,8 +102,16 @@ def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2) -> F64:
     uflat = np.flatnonzero(unknown)
     Eu = E[:, uflat]
     rhs = -(E @ np.where(known, radius, 0.0).ravel())
-    A = (Eu.T @ Eu).tocsc() + sp.identity(len(uflat), format="csc") * 1e-9
-    out.ravel()[uflat] = spsolve(A, Eu.T @ rhs)
+    b = Eu.T @ rhs
+    diag = np.full(len(uflat), 1e-9)
+    if soft_radius is not None and soft_weight is not None:
+        m = soft_radius.ravel()[uflat]
+        has = np.isfinite(m)
+        ws = np.where(has, soft_weight.ravel()[uflat], 0.0)
+        diag += ws
+        b = b + ws * np.where(has, m, 0.0)
+    A = (Eu.T @ Eu).tocsc() + sp.diags(diag, format="csc")
+    out.ravel()[uflat] = spsolve(A, b)
     return out
 
 
@@ -120,7 +135,8 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     new = full & ~kept
     hole_lab, n_holes = ndimage.label(new)
     hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
-    r = fair_fill(r, new, config.fair_order)
+    soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
+    r = fair_fill(r, new, config.fair_order, grid.weak_radius, soft_w)
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid

@@ -13,7 +13,8 @@ every curved feature short by the chord's sag. So each cell's radius is then mov
 quadric of that view's depth image instead (``resample="quadric"``): a 3×3 fit (nearly
 interpolating, for lip, lid and nostril rims) blended into a 5×5 fit (which also averages the
 noise) wherever the 5×5 fit's residual shows the window is smooth. Cells whose summed confidence
-stays low (every view grazing or at its border) are left to the hole filling (stage 5).
+stays low (every view grazing or at its border) are left to the hole filling (stage 5), which
+holds them softly to their fused radius (``SphereGrid.weak_radius``).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ class MergeConfig:
     smooth_hi: float = 2.5  # … and not above this (the 3×3 fit there)
     fit_max_range_mm: float = 6.0  # no fit over a window whose depths span more (a depth jump)
     max_correction_mm: float = 1.0  # a quadric may move a cell's radius at most this far
-    min_total_weight: float = 0.3  # cells with less summed confidence are left to the hole filling
+    min_total_weight: float = 0.25  # cells with less summed confidence are left to the hole filling
 
 
 @dataclass
@@ -66,7 +67,8 @@ class SphereGrid:
     frame from ``centre``; column j ↔ φ = phi0 + j·step, row i ↔ ψ = psi0 − i·step (row 0 on top).
 
     radius: (H, W) mm, NaN where no data; weight: (H, W) summed confidence; filled: (H, W) cells
-    whose radius was made by model editing rather than measured.
+    whose radius was made by model editing rather than measured; weak_radius: (H, W) the fused
+    radius of cells left out for too little confidence (NaN elsewhere), soft data for the filling.
     """
 
     centre: F64
@@ -76,6 +78,7 @@ class SphereGrid:
     radius: F64
     weight: F64
     filled: NDArray[np.bool_]
+    weak_radius: F64 | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -326,11 +329,11 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
     if config.smooth_mm > 0:
         fused = smooth_radius(fused, wsum, config.smooth_mm / config.spacing_mm)
     weak = np.isfinite(fused) & (wsum < config.min_total_weight)
+    weak_radius = np.where(weak, fused, np.nan)
     fused = np.where(weak, np.nan, fused)
-    wsum = np.where(weak, 0.0, wsum)
     n_views = np.where(weak, 0, (W > 0).sum(0))
     grid = SphereGrid(centre=centre, phi0=phi0, psi0=psi0, step=step, radius=fused, weight=wsum,
-                      filled=np.zeros(fused.shape, dtype=bool))
+                      filled=np.zeros(fused.shape, dtype=bool), weak_radius=weak_radius)
     report = {"grid_shape": [h, w], "spacing_mm": config.spacing_mm, "step_deg": float(np.degrees(step)),
               "cells_measured": int(np.isfinite(fused).sum()),
               "cells_by_view_count": {str(k): int((n_views == k).sum()) for k in range(1, len(meshes) + 1)},
