@@ -336,12 +336,14 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
 
 
 def tsdf_grid(result: ReconResult, K: Any, voxel_mm: float, trunc_mm: float = 3.0, band_mm: float = 3.0,
-              min_weight: float = 0.3) -> tuple[Any, int]:
+              min_weight: float = 0.25) -> tuple[Any, int]:
     """Volumetric fusion for the method comparison (not used by the pipeline): a projective TSDF of
     the same spike-corrected views, poses and confidences, on voxels of ``voxel_mm`` in a band of
     ±``band_mm`` around the pipeline's surface (a dense head-sized volume at 0.5 mm would hold ~10⁸
     voxels), extracted KinectFusion-style by casting the merge grid's rays through the trilinear
-    TSDF to its zero crossing. Returns a SphereGrid like the merge's (holes not yet filled)."""
+    TSDF to its zero crossing; cells whose TSDF weight there is below ``min_weight`` (the merge's
+    weak-cell gate) are left to the filling as weak data. Returns a SphereGrid like the merge's and
+    the number of voxels."""
     import dataclasses
 
     from pipeline.geometry import project_points
@@ -407,11 +409,27 @@ def tsdf_grid(result: ReconResult, K: Any, voxel_mm: float, trunc_mm: float = 3.
     t0 = ts[k] + (ts[np.minimum(k + 1, len(ts) - 1)] - ts[k]) * f0 / np.where(f0 != f1, f0 - f1, 1.0)
     w0 = Ws[np.arange(len(k)), k]
     rad = np.full(g.radius.shape, np.nan)
+    weak = np.full(g.radius.shape, np.nan)
     wgt = np.zeros(g.radius.shape)
     keep = has & (w0 >= min_weight)
     rad[ok] = np.where(keep, r0 + t0, np.nan)
-    wgt[ok] = np.where(keep, w0, 0.0)
-    return dataclasses.replace(g, radius=rad, weight=wgt, filled=np.zeros(rad.shape, dtype=bool)), len(vox)
+    weak[ok] = np.where(has & ~keep, r0 + t0, np.nan)
+    wgt[ok] = np.where(has, w0, 0.0)
+    return dataclasses.replace(g, radius=rad, weight=wgt, filled=np.zeros(rad.shape, dtype=bool),
+                               weak_radius=weak), len(vox)
+
+
+def accuracy_fill(r: ReconResult, truth: SessionTruth) -> float:
+    """RMS (mm) of the filled vertices outside the nostril openings (as in ``accuracy``)."""
+    fm = r.full_mesh
+    vh = head_frame(r, truth, fm.vertices)
+    lm = truth.landmarks_head
+    nostril = np.zeros(len(vh), dtype=bool)
+    for side in ("left", "right"):
+        nostril |= np.linalg.norm(vh - 0.5 * (lm[f"{side}_alar"] + lm["subnasale"]), axis=1) < 8.0
+    sel = fm.filled & ~nostril
+    d = ev.signed_offsets(vh[sel], truth.vertices_head, truth.faces)
+    return float(np.sqrt(np.mean(d**2))) if len(d) else 0.0
 
 
 def merge_figures(r: ReconResult, truth: SessionTruth, vertices: np.ndarray, filled: np.ndarray, flat: Any,
@@ -421,10 +439,18 @@ def merge_figures(r: ReconResult, truth: SessionTruth, vertices: np.ndarray, fil
     face = face_region(truth, vh) & ~filled
     d = ev.signed_offsets(vh, truth.vertices_head, truth.faces)
     band = (np.abs(vh[:, 1] - wy) < 0.8) & (np.abs(vh[:, 0]) < 30) & ~filled
-    return {"rms_mm": float(np.sqrt(np.mean(d[face] ** 2))), "p99_mm": float(np.percentile(np.abs(d[face]), 99)),
+    p99 = float(np.percentile(np.abs(d[face]), 99))
+    # where the worst 1 % lies: the nearest landmark of each of those vertices, and their sign
+    worst = face & (np.abs(d) > p99)
+    names = list(truth.landmarks_head)
+    lm = np.array([truth.landmarks_head[n] for n in names])
+    near = np.argmin(np.linalg.norm(vh[worst][:, None] - lm[None], axis=2), axis=1)
+    counts = np.bincount(near, minlength=len(names))
+    return {"rms_mm": float(np.sqrt(np.mean(d[face] ** 2))), "p99_mm": p99,
             "wrinkle_depth_mm": float(-ev.signed_offsets(vh[band], flat.vertices, flat.faces).mean()),
             "filled_rms_mm": float(np.sqrt(np.mean(d[filled] ** 2))) if filled.any() else 0.0,
-            "vertices": len(vertices)}
+            "vertices": len(vertices), "worst_1pct_outside_fraction": float((d[worst] > 0).mean()),
+            "worst_1pct_nearest_landmark": {names[i]: int(counts[i]) for i in np.argsort(-counts)[:6]}}
 
 
 def ablation(seed: int, work: Path) -> dict[str, Any]:
@@ -448,6 +474,9 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     variants: dict[str, dict[str, Any]] = {
         "quadric resampling, weighted, weak cells filled (default)": {},
         "quadric, weak cells kept": {"merge": {"min_total_weight": 0.0}},
+        "quadric, gate 0.15": {"merge": {"min_total_weight": 0.15}},
+        "quadric, gate 0.2": {"merge": {"min_total_weight": 0.2}},
+        "quadric, gate 0.3": {"merge": {"min_total_weight": 0.3}},
         "linear resampling, weak cells filled": {"merge": {"resample": "linear"}},
         "linear, weighted (the previous default)": {"merge": linear},
         "linear, uniform weights": {"merge": {**linear, "blend": "uniform"}},
@@ -458,13 +487,26 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
         "quadric, 5x5 fit only": {"merge": {"smooth_lo": 1e8, "smooth_hi": 1e9}},
         "quadric, grid 0.8 mm": {"merge": {"spacing_mm": 0.8}}, "quadric, grid 1.3 mm": {"merge": {"spacing_mm": 1.3}},
         "quadric, fill fairing order 3": {"edit": {"fair_order": 3}},
+        "quadric, fill ignores weak cells": {"edit": {"weak_data_weight": 0.0}},
+        "quadric, fill weak-data weight 10": {"edit": {"weak_data_weight": 10.0}},
     }
     for name, doc in variants.items():
         cfg = config_from_dict({**doc, "report_images": False, "reduction_figures": False})
         t0 = time.perf_counter()
         r = reconstruct(session, work / f"abl{seed}", cfg)
         out["merge"][name] = {**merge_figures(r, truth, r.full_mesh.vertices, r.full_mesh.filled, flat, wy),
+                              "filled_outside_nostrils_rms_mm": accuracy_fill(r, truth),
                               "merge_s": r.report["times_s"]["merge"], "seconds": time.perf_counter() - t0}
+    # the same subject with no depth noise and no spikes: what the resampling alone costs
+    root0 = work / f"a0{seed}"
+    truth0 = write_simulated_session(root0, seed=seed, noise_sigma_mm=0.0, spikes=False, landmark_noise_px=1.0,
+                                     wrinkle_depth_mm=0.3)
+    noise_free: dict[str, dict[str, Any]] = {"noise-free: quadric (default)": {},
+                                             "noise-free: linear, weak cells kept": {"merge": linear}}
+    for name, doc in noise_free.items():
+        r = reconstruct(read_session(root0), work / f"abl0{seed}",
+                        config_from_dict({**doc, "report_images": False, "reduction_figures": False}))
+        out["merge"][name] = merge_figures(r, truth0, r.full_mesh.vertices, r.full_mesh.filled, flat, wy)
     # volumetric fusion (TSDF) of the same views, extracted on the same grid and edited the same way
     from pipeline.recon.edit import edit_grid
     from pipeline.recon.run import _full_mesh
