@@ -1,9 +1,13 @@
-"""The animation on a real reconstruction output (simulated session → pipeline.recon): the physics runs
-on a decimated simulation mesh of the requested size, the full-resolution textured mesh follows it
-through the embedding, the landmarks move in their FACS directions, and every output is written.
+"""The animation on a real reconstruction output (simulated session → pipeline.recon) at the default
+simulation size (animate.SIM_ELEMENTS, the paper's ~7,200 tissue elements): the physics runs on the
+decimated mesh, the full-resolution textured mesh follows it through the embedding, no region a muscle
+moves is held kinematic, each FACS action unit moves the landmarks its way by at least 2 mm, the
+expressions combine their AUs, no node moves more than 20 mm, and the GLB passes the Khronos
+validator.
 
-The test simulates 3,000 tissue elements (not the default 7,200) so it stays within the suite's time
-budget; the benchmark tests/benchmarks/bench_animate_model.py runs the default size."""
+To stay lean the face is built once per module, AU12 and AU26 are checked in the expressions that
+animate_model writes (happiness = AU6+12, surprise = AU1+2+5+26), and AUs acting on separate regions
+share one simulation: AU1+2 with AU10 and AU15, AU4 with AU9."""
 
 from __future__ import annotations
 
@@ -14,16 +18,24 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.anim.animate import prepare_simulation
+from pipeline.anim.animate import SIM_ELEMENTS, Simulation, prepare_simulation
 from pipeline.anim.embed import deform
+from pipeline.anim.facs import controls_from_aus
+from pipeline.anim.simulate import RunResult, run_to_equilibrium
 from pipeline.face_model import FaceModel, load_face_model
 from pipeline.gltf import accessor_array, read_glb
 from pipeline.recon.run import reconstruct
 from pipeline.session_format import read_session
 from simulator.sessions import write_simulated_session
+from tests.test_anim_outputs import assert_valid_gltf, khronos_validate
 
-SIM_ELEMENTS = 3000
 EXPRESSIONS = ("happiness", "surprise")
+MAX_STEPS = 40
+# landmarks of regions the muscles move: none may have a kinematic node this close (mm)
+MOVED = ("right_mouth_corner", "left_mouth_corner", "upper_lip_mid", "lower_lip_mid", "right_alar", "left_alar",
+         "subnasale", "nose_tip", "chin", "right_brow_inner", "left_brow_inner", "right_brow_outer",
+         "left_brow_outer", "right_cheekbone", "left_cheekbone", "glabella")
+FREE_RADIUS_MM = 8.0
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +45,30 @@ def animated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, FaceModel,
     root = tmp_path_factory.mktemp("anim-real")
     write_simulated_session(root / "session", seed=1)
     reconstruct(read_session(root / "session"), root / "model")
-    summary = animate_model(root / "model", root / "out", EXPRESSIONS, max_steps=40, sim_elements=SIM_ELEMENTS)
+    summary = animate_model(root / "model", root / "out", EXPRESSIONS, max_steps=MAX_STEPS)
     return root, load_face_model(root / "model"), summary
+
+
+@pytest.fixture(scope="module")
+def sim(animated: tuple[Path, FaceModel, dict[str, Any]]) -> Simulation:
+    return prepare_simulation(animated[1])
+
+
+AU_RUNS = {"1+2+10+15": {1: 1.0, 2: 1.0, 10: 1.0, 15: 1.0}, "4+9": {4: 1.0, 9: 1.0}}
+
+
+@pytest.fixture(scope="module")
+def au_runs(sim: Simulation) -> dict[str, tuple[dict[str, np.ndarray], RunResult]]:
+    """Per AU set: landmark motion (mm) in the face frame (x subject's left, y up, z forward) after
+    MAX_STEPS frames, and the run."""
+    face = sim.face
+    out = {}
+    for key, aus in AU_RUNS.items():
+        act, jaw = controls_from_aus(aus)
+        res = run_to_equilibrium(face, act, jaw, max_steps=MAX_STEPS)
+        d = (sim.landmark_positions(res.x) - sim.landmark_positions(face.skin.rest)) @ face.frame.R()
+        out[key] = ({n: d[i] for i, n in enumerate(face.landmark_names)}, res)
+    return out
 
 
 @pytest.mark.slow
@@ -48,18 +82,71 @@ def test_physics_runs_on_the_decimated_mesh(animated: tuple[Path, FaceModel, dic
 
 
 @pytest.mark.slow
-def test_landmarks_move_in_facs_directions(animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
+def test_only_the_mesh_border_is_kinematic(sim: Simulation) -> None:
+    """Tight folds (nostrils, lip corners) are repaired in the inner layers, never held."""
+    face = sim.face
+    nv = face.skin.nv
+    assert np.array_equal(face.kinematic[:nv], face.skin.boundary)
+    epi = face.skin.rest[:nv]
+    lm = face.landmark_positions(face.skin.rest)
+    for name in MOVED:
+        d = np.linalg.norm(epi[face.kinematic[:nv]] - lm[face.landmark_names.index(name)], axis=1)
+        assert d.min() > FREE_RADIUS_MM, f"a kinematic node {d.min():.1f} mm from the {name}"
+
+
+@pytest.mark.slow
+def test_expressions_move_the_landmarks_their_way(animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
+    """Happiness = AU6+12: both lip corners up, outwards and back, alike on both sides; surprise =
+    AU1+2+5+26: brows up and the mouth opens (model frame: X subject's left, Y up, Z forward)."""
     _, _, s = animated
     happy = {k: np.array(v) for k, v in s["expressions"]["happiness"]["landmark_displacement_mm"].items()}
     surprise = {k: np.array(v) for k, v in s["expressions"]["surprise"]["landmark_displacement_mm"].items()}
+    r, left = happy["right_mouth_corner"], happy["left_mouth_corner"]
+    for c in (r, left):
+        assert c[1] >= 2.0 and c[2] < 0                            # AU12: lip corners up and back
+    assert r[0] < 0 < left[0]                                      # outwards (model X = subject's left)
+    assert 0.75 < np.linalg.norm(r) / np.linalg.norm(left) < 1.33  # the two corners move alike
+    assert abs(r[1] - left[1]) < 0.25 * (r[1] + left[1]) / 2 + 0.5
     for side in ("right", "left"):
-        assert happy[f"{side}_mouth_corner"][1] >= 2.0, side     # AU12: lip corners up
-        assert surprise[f"{side}_brow_inner"][1] >= 2.0, side    # AU1+2: brows up
+        assert surprise[f"{side}_brow_inner"][1] >= 2.0, side       # AU1+2: brows up
         assert surprise[f"{side}_brow_outer"][1] >= 1.0, side
-    # AU12 pulls each corner outwards towards its cheekbone (model X = subject's left)
-    assert happy["right_mouth_corner"][0] < 0 < happy["left_mouth_corner"][0]
+    assert (surprise["upper_lip_mid"] - surprise["lower_lip_mid"])[1] >= 2.0   # AU26: the mouth opens
     for e in s["expressions"].values():
-        assert e["inverted_elements"] == 0
+        assert e["inverted_elements"] == 0 and e["max_displacement_mm"] <= 20.0
+
+
+@pytest.mark.slow
+def test_au1_2_raise_the_brows_au10_the_upper_lip_and_au15_lowers_the_lip_corners(
+        au_runs: dict[str, tuple[dict[str, np.ndarray], RunResult]]) -> None:
+    m, _ = au_runs["1+2+10+15"]
+    for side in ("right", "left"):
+        assert m[f"{side}_brow_inner"][1] >= 2.0 and m[f"{side}_brow_outer"][1] >= 2.0, side
+        assert m[f"{side}_mouth_corner"][1] <= -2.0, side
+    assert m["upper_lip_mid"][1] >= 2.0
+
+
+@pytest.mark.slow
+def test_au4_draws_the_inner_brows_down_and_together_and_au9_raises_the_upper_lip(
+        au_runs: dict[str, tuple[dict[str, np.ndarray], RunResult]]) -> None:
+    m, _ = au_runs["4+9"]
+    r, left = m["right_brow_inner"], m["left_brow_inner"]
+    assert r[1] < 0 and left[1] < 0 and r[0] - left[0] > 0       # down, and towards the midline
+    assert np.hypot(r[0], r[1]) >= 2.0 and np.hypot(left[0], left[1]) >= 2.0
+    assert m["upper_lip_mid"][1] >= 2.0
+
+
+@pytest.mark.slow
+def test_au_runs_stay_within_20_mm(au_runs: dict[str, tuple[dict[str, np.ndarray], RunResult]]) -> None:
+    for key, (_, res) in au_runs.items():
+        assert np.all(np.isfinite(res.x)), key
+        assert res.max_displacement_mm <= 20.0, f"AU{key}: a node moves {res.max_displacement_mm:.1f} mm"
+
+
+@pytest.mark.slow
+def test_no_tissue_element_inverts_in_the_au_runs(
+        au_runs: dict[str, tuple[dict[str, np.ndarray], RunResult]]) -> None:
+    for key, (_, res) in au_runs.items():
+        assert res.inverted == 0, f"AU{key}: {res.inverted} tissue elements inverted"
 
 
 @pytest.mark.slow
@@ -85,6 +172,15 @@ def test_render_mesh_motion_is_bounded(animated: tuple[Path, FaceModel, dict[str
 
 
 @pytest.mark.slow
+def test_glb_of_the_real_face_passes_the_khronos_validator(
+        animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
+    root, model, _ = animated
+    report = khronos_validate(root / "out" / "face_animated.glb")
+    assert_valid_gltf(report)
+    assert report["info"]["totalVertexCount"] == len(model.vertices)
+
+
+@pytest.mark.slow
 def test_outputs_are_written(animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
     root, _, s = animated
     out = root / "out"
@@ -97,9 +193,9 @@ def test_outputs_are_written(animated: tuple[Path, FaceModel, dict[str, Any]]) -
 
 
 @pytest.mark.slow
-def test_embedding_reproduces_the_rest_mesh(animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
+def test_embedding_reproduces_the_rest_mesh(animated: tuple[Path, FaceModel, dict[str, Any]],
+                                            sim: Simulation) -> None:
     _, model, _ = animated
-    sim = prepare_simulation(model, SIM_ELEMENTS)
     face = sim.face
     epi = face.skin.rest[: face.skin.nv]
     assert np.abs(sim.render_positions(face.skin.rest) - model.vertices).max() < 1e-6
