@@ -61,6 +61,18 @@ class _Builder:
         return len(self.accessors) - 1
 
 
+def _power_of_two(texture: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The texture scaled up to power-of-two sides (UVs are relative, so the mapping is unchanged).
+    WebGL 1 viewers cannot mipmap or repeat other sizes; the Khronos validator flags them
+    (IMAGE_NPOT_DIMENSIONS)."""
+    h, w = texture.shape[:2]
+    pw, ph = 1 << max(0, (w - 1).bit_length()), 1 << max(0, (h - 1).bit_length())
+    if (pw, ph) == (w, h):
+        return texture
+    out: NDArray[np.uint8] = np.asarray(cv2.resize(texture, (pw, ph), interpolation=cv2.INTER_CUBIC), dtype=np.uint8)
+    return out
+
+
 def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray[np.uint8],
               targets: dict[str, F64], timeline: tuple[F64, list[F64]] | None = None) -> bytes:
     """GLB bytes. ``vertices`` (N, 3) mm model frame; ``uv`` (N, 2) OBJ convention (v up);
@@ -83,7 +95,7 @@ def build_glb(vertices: F64, faces: NDArray[np.int64], uv: F64, texture: NDArray
     for pos in frames:
         morph.append({"POSITION": b.accessor((np.asarray(pos, np.float32) - v), "VEC3", target=ARRAY_BUFFER,
                                              bounds=True)})
-    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(texture), cv2.COLOR_RGB2BGR))
+    ok, png = cv2.imencode(".png", cv2.cvtColor(_power_of_two(np.ascontiguousarray(texture)), cv2.COLOR_RGB2BGR))
     if not ok:
         raise PipelineError("could not encode the face texture as PNG")
     img_view = b.view(png.tobytes())

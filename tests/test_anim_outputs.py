@@ -92,10 +92,11 @@ def three_js_load(glb: Path, tmp: Path) -> dict[str, Any]:
 
 
 def assert_valid_gltf(report: dict[str, Any]) -> None:
-    """No error and no warning from the validator (infos and hints are listed in the message)."""
+    """No error, warning, info or hint from the validator (each one is listed in the message)."""
     issues = report["issues"]
     listed = [f"{m['code']} ({m['severity']}) {m.get('pointer', '')}: {m['message']}" for m in issues["messages"]]
-    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, "\n".join(listed)
+    assert issues["numErrors"] == issues["numWarnings"] == issues["numInfos"] == issues["numHints"] == 0, \
+        "\n".join(listed)
 
 
 @pytest.fixture(scope="module")
