@@ -88,7 +88,7 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
     assert acc["interior_holes"] == 0
     assert res.report["figures"]["edit"]["holes_filled"] > 0
     assert acc["filled_patches_outside_nostrils"]["rms_mm"] <= 0.4
-    assert acc["filled_patches_all"]["rms_mm"] <= 0.5  # incl. nostril openings (cavities in the truth)
+    assert acc["filled_patches_all"]["rms_mm"] <= 0.45  # incl. nostril openings (cavities in the truth)
 
 
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
