@@ -15,10 +15,11 @@ from itertools import combinations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import Intrinsics, apply, homogeneous, invert, project_points
+from pipeline.geometry import Intrinsics, apply, homogeneous, invert, pixel_rays, project_points
 from pipeline.recon.errors import LandmarkError, RegistrationError
 from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 
@@ -35,7 +36,15 @@ class RegistrationConfig:
     prior: MAP with the turntable pose as a Gaussian prior, σ from ``head_motion_deg``/``_mm`` of the
     subject in each view and ``turntable_angle_deg`` (off: the landmarks alone, as the paper);
     icp_*: ICP iterations, stride over the grid, initial and minimum rejection distance,
-    max normal disagreement, minimum overlap correspondences per pair, convergence tolerances."""
+    max normal disagreement, minimum overlap correspondences per pair, convergence tolerances;
+    icp_weights "inverse_variance" (each residual by its variance from both samples' measured depth
+    noise, ``icp_target_variance`` = the fitted surface's variance relative to one sample's) or
+    "confidence" (the former: product of confidence-scaled inverse variances); icp_loss
+    "tukey"/"cauchy"/"huber" with constant ``icp_loss_c`` × the MAD scale of the standardised
+    residuals; icp_target "quadric" (the other view's local quadratics, ``icp_fit_radius_px``,
+    ``icp_fit_irls`` reweightings), "grid_quadric" (its samples moved onto them, bilinear) or
+    "samples" (its samples, bilinear); icp_edge_px: samples at most this far from a missing one are
+    left out; icp_max_incidence_deg: correspondences seen more obliquely by either view are left out."""
 
     reference: str = "front"
     min_landmarks: int = 3
@@ -60,10 +69,19 @@ class RegistrationConfig:
     icp_reject_k: float = 3.0
     icp_max_normal_deg: float = 40.0
     icp_min_overlap: int = 300
-    icp_tol_deg: float = 1e-4
-    icp_tol_mm: float = 1e-4
+    icp_tol_deg: float = 5e-4
+    icp_tol_mm: float = 5e-4
     icp_max_step_mm: float = 10.0
     icp_pairs: str = "all"  # "all" overlaps at once, or "reference": each view against the reference only
+    icp_weights: str = "inverse_variance"
+    icp_loss: str = "tukey"
+    icp_loss_c: float = 4.685
+    icp_target: str = "quadric"
+    icp_target_variance: float = 0.2
+    icp_edge_px: float = 0.0
+    icp_fit_radius_px: int = 2
+    icp_fit_irls: int = 2
+    icp_max_incidence_deg: float = 85.0
 
 
 @dataclass
@@ -427,48 +445,144 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     return T_out, rep, T_alone
 
 
-def _skew_cross_rows(p: F64, n: F64) -> F64:
-    return np.cross(p, n)
+@dataclass
+class IcpView:
+    """One view prepared for ICP (scanner frame, range grid, mm): the samples as measured, the
+    surface the other views are matched against, normals, confidences, depth-noise σ and which
+    samples take part."""
+
+    points: F64
+    surface: F64  # (H, W, 3): the samples, or with icp_target "grid_quadric" moved onto their quadric
+    quadric: F64 | None  # (H, W, 6) local depth quadratics in range pixels (spikes.local_fit), NaN unfitted
+    normals: F64
+    confidence: F64
+    sigma_mm: F64
+    usable: NDArray[np.bool_]
 
 
-def _pair_correspondences(ma: RangeMesh, mb: RangeMesh, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
-                          reject_mm: float, max_normal_deg: float) -> tuple[F64, F64, F64, F64]:
-    """Projective association: A's samples → B's range image. Returns model-frame p_a, q_b, n_b, weight."""
-    pa = ma.points[::stride, ::stride].reshape(-1, 3)
-    na = ma.normals[::stride, ::stride].reshape(-1, 3)
-    ca = (ma.confidence * inverse_variance(ma.noise_mm))[::stride, ::stride].ravel()
-    ok = np.isfinite(pa[:, 2]) & (ca > 0)
-    pa, na, ca = pa[ok], na[ok], ca[ok]
+def prepare_icp_view(mesh: RangeMesh, config: RegistrationConfig) -> IcpView:
+    """Per-view ICP data. With icp_target "quadric" (default) every sample gets the robust quadratic
+    z(u, v) fitted to its (2r+1)² window including itself (the spike stage's fit): the target
+    surface then carries a fraction of one sample's noise and follows the curvature between samples."""
+    from pipeline.recon.spikes import SpikeConfig, local_fit
+
+    if config.icp_target not in ("quadric", "grid_quadric", "samples"):
+        raise RegistrationError(f"registration.icp_target must be 'quadric', 'grid_quadric' or 'samples', "
+                                f"got {config.icp_target!r}")
+    pts = mesh.points
+    z = pts[..., 2]
+    valid = np.isfinite(z) & (mesh.confidence > 0)
+    sigma = np.nan_to_num(mesh.noise_mm, nan=0.1)
+    surface, quadric = pts, None
+    if config.icp_target != "samples":
+        fit = local_fit(np.where(valid, z, np.nan), valid,
+                        SpikeConfig(radius_px=config.icp_fit_radius_px, irls_iterations=config.icp_fit_irls),
+                        float(np.median(sigma[valid])), include_centre=True)
+        ok = valid & (fit.support >= 12) & np.isfinite(fit.pred)
+        if config.icp_target == "quadric" and fit.coef is not None:
+            quadric = np.where(ok[..., None], fit.coef, np.nan)
+        else:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(ok, fit.pred / np.where(valid, z, 1.0), 1.0)
+            surface = np.where(valid[..., None], pts * scale[..., None], np.nan)
+    # icp_edge_px > 0 leaves out samples that close to a hole or depth jump (measured: no gain)
+    usable = valid & (ndimage.distance_transform_edt(valid) > config.icp_edge_px)
+    return IcpView(points=pts, surface=surface, quadric=quadric, normals=mesh.normals,
+                   confidence=mesh.confidence, sigma_mm=sigma, usable=usable)
+
+
+def sample_quadrics(quadric: F64, uv: F64, K: Intrinsics) -> tuple[F64, NDArray[np.bool_]]:
+    """Scanner-frame surface points (N, 3) at range pixel coords uv (N, 2): the four surrounding
+    samples' local quadratics evaluated at uv and blended bilinearly. Bilinear interpolation of the
+    samples themselves cuts the chord of a curved surface (h²κ/8: 0.03 mm on a cheek at the 2 mm
+    pixel pitch, 0.1 mm on the nose), which biased the poses by 0.02 mm on noise-free scans; a
+    blend of quadratics follows the curvature."""
+    h, w = quadric.shape[:2]
+    u, v = uv[:, 0], uv[:, 1]
+    inside = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    u0 = np.clip(np.floor(u).astype(int), 0, w - 2)
+    v0 = np.clip(np.floor(v).astype(int), 0, h - 2)
+    fu, fv = np.clip(u - u0, 0, 1), np.clip(v - v0, 0, 1)
+    z = np.zeros(len(uv))
+    for dv, du, wt in ((0, 0, (1 - fu) * (1 - fv)), (0, 1, fu * (1 - fv)), (1, 0, (1 - fu) * fv), (1, 1, fu * fv)):
+        c = quadric[v0 + dv, u0 + du]
+        a, b = fu - du, fv - dv
+        z += wt * (c[:, 0] + c[:, 1] * a + c[:, 2] * b + c[:, 3] * a * a + c[:, 4] * b * b + c[:, 5] * a * b)
+    ok = inside & np.isfinite(z)
+    return pixel_rays(uv, K) * z[:, None], ok
+
+
+def _pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
+                          reject_mm: float, config: RegistrationConfig) -> tuple[F64, F64, F64, F64]:
+    """Projective association: A's samples projected into B's range grid, B's surface sampled there.
+    Returns model-frame p_a, q_b, the symmetric normal and each residual's weight (with
+    icp_weights "inverse_variance": 1 / variance of the residual along the normal, mm⁻²)."""
+    sl = (slice(None, None, stride), slice(None, None, stride))
+    ok_a = va.usable[sl].ravel()
+    pa = va.points[sl].reshape(-1, 3)[ok_a]
+    na = va.normals[sl].reshape(-1, 3)[ok_a]
+    sa, ca = va.sigma_mm[sl].ravel()[ok_a], va.confidence[sl].ravel()[ok_a]
     pm = apply(Ta, pa)
     nm = na @ Ta[:3, :3].T
-    T_b_from_model = invert(Tb)
-    pb_s = apply(T_b_from_model, pm)
-    uv = project_points(pb_s, K)
-    # bilinear lookup keeps the in-plane offset p − q small, so normal noise adds little error
-    qb, ok_q = sample_grid(mb.points, uv)
-    nb, ok_n = sample_grid(mb.normals, uv)
-    cb, _ = sample_grid((mb.confidence * inverse_variance(mb.noise_mm))[..., None], uv)
-    nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
-    ok = ok_q & ok_n & (cb[:, 0] > 0)
-    cb = cb[:, 0]
-    qm = apply(Tb, qb[ok])
-    nbm = nb[ok] @ Tb[:3, :3].T
-    pm, nm, w_ = pm[ok], nm[ok], (ca[ok] * cb[ok])
-    cosn = np.sum(nm * nbm, axis=1)
-    keep = (np.linalg.norm(pm - qm, axis=1) < reject_mm) & (cosn > np.cos(np.radians(max_normal_deg)))
+    uv = project_points(apply(invert(Tb), pm), K)
+    # lookup along B's ray through p keeps the in-plane offset p − q small, so normal noise adds little
+    qb, ok_q = sample_grid(vb.surface, uv) if vb.quadric is None else sample_quadrics(vb.quadric, uv, K)
+    nb, ok_n = sample_grid(vb.normals, uv)
+    ub, _ = sample_grid(vb.usable[..., None].astype(np.float64), uv)
+    sb, _ = sample_grid(np.stack([vb.sigma_mm, vb.confidence], axis=-1), uv)
+    ok = ok_q & ok_n & (ub[:, 0] > 0.999)
+    qb, nb, sb, cb = qb[ok], nb[ok], sb[ok, 0], sb[ok, 1]
+    nb /= np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
+    qm = apply(Tb, qb)
+    nbm = nb @ Tb[:3, :3].T
+    pa, pm, nm, sa, ca = pa[ok], pm[ok], nm[ok], sa[ok], ca[ok]
     # symmetric point-to-plane: the mean of both normals halves the effect of either one's noise
-    n_sym = nm[keep] + nbm[keep]
+    n_sym = nm + nbm
     n_sym /= np.maximum(np.linalg.norm(n_sym, axis=1, keepdims=True), 1e-12)
-    return pm[keep], qm[keep], n_sym, w_[keep]
+    # a depth error δz moves a sample by δz·p/p_z (along its ray), along the normal by δz·(n·p/p_z):
+    # least at grazing incidence, where the confidence weighting gave such samples the least weight
+    ga = np.abs(np.sum(((pa / pa[:, 2:3]) @ Ta[:3, :3].T) * n_sym, axis=1))
+    gb = np.abs(np.sum(((qb / qb[:, 2:3]) @ Tb[:3, :3].T) * n_sym, axis=1))
+    cos_min = np.cos(np.radians(config.icp_max_incidence_deg))
+    keep = ((np.linalg.norm(pm - qm, axis=1) < reject_mm)
+            & (np.sum(nm * nbm, axis=1) > np.cos(np.radians(config.icp_max_normal_deg)))
+            & (ga > cos_min) & (gb > cos_min))
+    if config.icp_weights == "inverse_variance":
+        w = 1.0 / ((sa * ga) ** 2 + config.icp_target_variance * (sb * gb) ** 2)
+    elif config.icp_weights == "confidence":  # the former weighting, kept for the measured comparison
+        w = ca * inverse_variance(sa) * cb * inverse_variance(sb)
+    else:
+        raise RegistrationError(f"registration.icp_weights must be 'inverse_variance' or 'confidence', "
+                                f"got {config.icp_weights!r}")
+    return pm[keep], qm[keep], n_sym[keep], w[keep]
+
+
+def robust_weights(z: F64, loss: str, c: float) -> F64:
+    """IRLS weights of standardised residuals z for the M-estimator ``loss`` with tuning constant c
+    (in units of the robust scale): "tukey" (biweight, redescending: a missed spike gets none),
+    "cauchy", "huber"."""
+    a = np.abs(z) / c
+    if loss == "tukey":
+        return np.clip(1.0 - a**2, 0.0, None) ** 2
+    if loss == "cauchy":
+        return 1.0 / (1.0 + a**2)
+    if loss == "huber":
+        return np.minimum(1.0, 1.0 / np.maximum(a, 1e-12))
+    raise RegistrationError(f"registration.icp_loss must be 'tukey', 'cauchy' or 'huber', got {loss!r}")
 
 
 def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
               config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
-    """Point-to-plane ICP of all views at once: the reference is fixed, the others move together."""
+    """Point-to-plane ICP of all views at once: the reference is fixed, the others move together.
+
+    Each residual is weighted by its inverse variance (both samples' measured depth noise projected
+    on the normal) times an M-estimator weight on the residual standardised by that variance and
+    by the robust (MAD) scale of all standardised residuals."""
     names = list(meshes)
     free = [v for v in names if v != config.reference]
     col = {v: 6 * i for i, v in enumerate(free)}
     T = {v: T0[v].copy() for v in names}
+    views = {v: prepare_icp_view(meshes[v], config) for v in names}
     pairs = [(a, b) for a in names for b in names if a != b
              and (config.icp_pairs == "all" or config.reference in (a, b))]
     reject = config.icp_reject_mm
@@ -476,27 +590,24 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
     counts: dict[str, int] = {}
     for it in range(config.icp_iterations):
         rows: list[F64] = []
-        rhs: list[F64] = []
         wts: list[F64] = []
         resid_all: list[F64] = []
         for a, b in pairs:
             if a not in col and b not in col:
                 continue
-            pm, qm, n, w = _pair_correspondences(meshes[a], meshes[b], T[a], T[b], K, config.icp_stride,
-                                                 reject, config.icp_max_normal_deg)
+            pm, qm, n, w = _pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
             counts[f"{a}->{b}"] = len(pm)
             if len(pm) == 0:
                 continue
             r = np.sum((pm - qm) * n, axis=1)
             J = np.zeros((len(pm), 6 * len(free)))
             if a in col:
-                J[:, col[a]:col[a] + 3] = _skew_cross_rows(pm, n)
+                J[:, col[a]:col[a] + 3] = np.cross(pm, n)
                 J[:, col[a] + 3:col[a] + 6] = n
             if b in col:
-                J[:, col[b]:col[b] + 3] = -_skew_cross_rows(qm, n)
+                J[:, col[b]:col[b] + 3] = -np.cross(qm, n)
                 J[:, col[b] + 3:col[b] + 6] = -n
             rows.append(J)
-            rhs.append(-r)
             wts.append(w)
             resid_all.append(r)
         for v in free:
@@ -506,14 +617,14 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
                                         f"landmark registration; the views do not overlap (need "
                                         f"{config.icp_min_overlap}). Retake view {v} or check its landmarks")
         J = np.concatenate(rows)
-        b_ = np.concatenate(rhs)
         r_all = np.concatenate(resid_all)
-        # robust scale (MAD) → Huber-like weights; the rejection distance shrinks with the residuals
-        sigma = 1.4826 * float(np.median(np.abs(r_all)))
-        huber = np.minimum(1.0, 2.5 * sigma / np.maximum(np.abs(r_all), 1e-12))
-        wt = np.concatenate(wts) * huber
+        w_var = np.concatenate(wts)
+        # standardised residuals; their robust scale (MAD) absorbs a mis-estimated noise level
+        zs = r_all * np.sqrt(w_var)
+        scale = 1.4826 * float(np.median(np.abs(zs)))
+        wt = w_var * robust_weights(zs / max(scale, 1e-12), config.icp_loss, config.icp_loss_c)
         A = J.T @ (J * wt[:, None])
-        g = J.T @ (b_ * wt)
+        g = -J.T @ (r_all * wt)
         x = np.linalg.solve(A + 1e-9 * np.eye(len(g)), g)
         max_rot, max_tr = 0.0, 0.0
         for v in free:
@@ -525,6 +636,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
         if max_tr > config.icp_max_step_mm:
             raise RegistrationError(f"ICP did not converge: step of {max_tr:.1f} mm at iteration {it + 1}; "
                                     "check the landmarks of the side views")
+        sigma = 1.4826 * float(np.median(np.abs(r_all)))
         history.append({"iteration": it + 1, "rms_mm": float(np.sqrt(np.mean(r_all**2))), "sigma_mm": sigma,
                         "step_deg": max_rot, "step_mm": max_tr})
         reject = max(config.icp_reject_min_mm, min(reject, config.icp_reject_k * 3.0 * sigma))
@@ -536,8 +648,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
                                     f"(last step {history[-1]['step_deg']:.4f}°)")
     per_pair = {}
     for a, b in pairs:
-        pm, qm, n, _ = _pair_correspondences(meshes[a], meshes[b], T[a], T[b], K, config.icp_stride, reject,
-                                             config.icp_max_normal_deg)
+        pm, qm, n, _ = _pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
         if len(pm):
             r = np.sum((pm - qm) * n, axis=1)
             per_pair[f"{a}->{b}"] = {"correspondences": len(pm), "rms_mm": float(np.sqrt(np.mean(r**2))),

@@ -70,11 +70,14 @@ class SpikeResult:
 @dataclass
 class LocalFit:
     """Per-sample leave-one-out surface (H, W): predicted depth (mm, NaN where not fitted), inlier
-    residual RMS of the neighbours (mm) and inlier count."""
+    residual RMS of the neighbours (mm) and inlier count; ``coef`` (H, W, 6): the quadratic's
+    coefficients of 1, du, dv, du², dv², du·dv in range pixels about the sample (NaN where not
+    fitted), kept only when asked for."""
 
     pred: F64
     rms: F64
     support: NDArray[np.int64]
+    coef: F64 | None = None
 
 
 def _shift(a: F64, dv: int, du: int, fill: float = np.nan) -> F64:
@@ -107,11 +110,12 @@ def _median_of(Zn: F64) -> F64:
 
 
 def local_fit(z: F64, usable: BoolGrid, config: SpikeConfig, sigma_mm: float = 0.15,
-              only: BoolGrid | None = None) -> LocalFit:
+              only: BoolGrid | None = None, include_centre: bool = False) -> LocalFit:
     """Robust leave-one-out quadratic prediction of z at the finite samples (``only``: a subset).
 
     z: (H, W) depth along the scanner's +Z (mm), NaN missing; usable: samples that may serve as
-    neighbours; sigma_mm: noise σ setting the Tukey scale (4.685 σ).
+    neighbours; sigma_mm: noise σ setting the Tukey scale (4.685 σ); include_centre: fit the
+    sample itself too (a denoised surface, not a test of the sample) and return the coefficients.
     The first step is a plain least-squares fit to the neighbours within ``jump_mm`` of their
     median; the reweighting then drops neighbouring spikes from it.
     """
@@ -119,7 +123,7 @@ def local_fit(z: F64, usable: BoolGrid, config: SpikeConfig, sigma_mm: float = 0
     h, w = z.shape
     pad = np.pad(np.where(usable, z, np.nan), r, constant_values=np.nan)
     vv, uu = np.nonzero(np.isfinite(z) if only is None else np.isfinite(z) & only)
-    offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)]
+    offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if include_centre or (dv, du) != (0, 0)]
     B = np.array([[1.0, du, dv, du * du, dv * dv, du * dv] for dv, du in offsets])  # (n, 6)
     BB = (B[:, :, None] * B[:, None, :]).reshape(len(B), 36)
     Zn = np.stack([pad[vv + r + dv, uu + r + du] for dv, du in offsets], axis=1)  # (N, n)
@@ -143,6 +147,9 @@ def local_fit(z: F64, usable: BoolGrid, config: SpikeConfig, sigma_mm: float = 0
     rms = np.sqrt((np.where(inl, res, 0.0) ** 2).sum(1) / np.maximum(support - 6, 1))
     out = LocalFit(np.full((h, w), np.nan), np.full((h, w), np.nan), np.zeros((h, w), dtype=np.int64))
     out.pred[vv, uu], out.rms[vv, uu], out.support[vv, uu] = coef[:, 0], rms, support
+    if include_centre:
+        out.coef = np.full((h, w, 6), np.nan)
+        out.coef[vv, uu] = coef
     return out
 
 
