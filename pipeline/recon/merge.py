@@ -56,7 +56,8 @@ class MergeConfig:
     fit_large_px: float = 1.2  # Gaussian σ (range px) of the 5×5 quadric fit
     smooth_lo: float = 1.5  # 5×5 fit used fully below this × the view's median 5×5 residual …
     smooth_hi: float = 2.5  # … and not above this (the 3×3 fit there)
-    fit_max_range_mm: float = 6.0  # no fit over a window whose depths span more (a depth jump)
+    fit_max_range_mm: float = 16.0  # no fit over a window whose depths span more (a depth jump)
+    taper_cells: float = 2.0  # the correction fades in over this many cells from where it stops
     max_correction_mm: float = 1.0  # a quadric may move a cell's radius at most this far
     min_total_weight: float = 0.25  # cells with less summed confidence are left to the hole filling
 
@@ -219,7 +220,7 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     the 3-D chord) has depth z in the scanner; the quadric's depth there differs by Δz along the
     scanner ray, a displacement D that moves the surface by n·D along its normal n and the cell's
     radius by n·D / (n·d) along the cell direction d (skipped where the surface is edge-on,
-    |n·d| < 0.2)."""
+    |n·d| < 0.2, or no fit exists; faded in over ``taper_cells`` from there, so it adds no step)."""
     h, w = radius.shape
     H, W = mesh.points.shape[:2]
     pts = np.nan_to_num(mesh.points.reshape(-1, 3))
@@ -250,8 +251,12 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     nd = np.sum(n * d, 1)
     edge_on = np.abs(nd) < 0.2
     corr = np.where(edge_on, 0.0, np.sum(n * D, 1) / np.where(edge_on, 1.0, nd))
+    # fade the correction in from every cell that has none (no fit, edge-on, not covered): no step
+    has = np.zeros(h * w, dtype=bool)
+    has[cells] = good & ~edge_on
+    fade = np.clip(ndimage.distance_transform_edt(has.reshape(h, w)).ravel()[cells] / config.taper_cells, 0.0, 1.0)
     out = radius.copy()
-    out.ravel()[cells] += np.clip(corr, -config.max_correction_mm, config.max_correction_mm)
+    out.ravel()[cells] += fade * np.clip(corr, -config.max_correction_mm, config.max_correction_mm)
     return out
 
 
