@@ -14,11 +14,22 @@ from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
 from pipeline.gltf import build_glb
 from pipeline.recon import cache
 from pipeline.recon.edit import boundary_components, close_small_loops, fair_fill
+from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes
 from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, exact_distances, reduce_mesh, reduction_error
-from pipeline.recon.register import click_jacobian, kabsch, powell_landmarks, rotation_angle_deg, rotvec_T
+from pipeline.recon.register import (
+    RegistrationConfig,
+    click_jacobian,
+    kabsch,
+    powell_landmarks,
+    prepare_icp_view,
+    rotation_angle_deg,
+    rotvec_T,
+    sample_grid,
+    sample_quadrics,
+)
 from pipeline.recon.run import ConfigError, config_from_dict
 from pipeline.recon.spikes import SpikeConfig, remove_spikes
 
@@ -317,3 +328,64 @@ def test_landmark_over_a_hole_is_ray_cast_onto_the_surface() -> None:
     t = d @ c - np.sqrt((d @ c) ** 2 - (c @ c - 90.0**2))
     assert np.linalg.norm(pts["over_hole"] - t * d) < 0.05
     assert abs(np.linalg.norm(pts["on_range"] - c) - 90.0) < 0.05
+
+
+def test_free_space_test_flags_spikes_in_front_of_the_other_view() -> None:
+    """Spikes of one view (1-4 mm towards its scanner) lie in the air another view saw through:
+    flagged where that view sees the place; dents (pushed away, behind the other view's surface)
+    and good samples are not; refilled samples land back on the sphere."""
+    rng = np.random.default_rng(5)
+    z = sphere_depth()
+    meshes, poses = {}, {}
+    spikes = (rng.random(z.shape) < 0.02) & np.isfinite(z)
+    dents = (rng.random(z.shape) < 0.01) & np.isfinite(z) & ~spikes
+    for name, ang in (("front", 0.0), ("right45", 30.0)):
+        zn = z + rng.normal(0, 0.1, z.shape)
+        if name == "front":
+            zn[spikes] -= rng.uniform(1.0, 4.0, spikes.sum())
+            zn[dents] += rng.uniform(1.0, 4.0, dents.sum())
+        meshes[name] = range_to_mesh(zn, K, RangeMeshConfig())
+        T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+            rot_y(ang), np.zeros(3))
+        poses[name] = np.linalg.inv(T_s_m)
+    flags = free_space_violations(meshes, poses, K, FreeSpaceConfig())
+    # where the right view sees the true point of a front sample (well inside its image of the sphere)
+    pts = np.stack([(np.mgrid[0:200, 0:200][1] - K.cx) / K.fx * z, (np.mgrid[0:200, 0:200][0] - K.cy) / K.fy * z,
+                    z], -1)
+    pb = apply(np.linalg.inv(poses["right45"]) @ poses["front"], pts.reshape(-1, 3))
+    uvf = np.nan_to_num(pb[:, :2] / pb[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy], nan=-1.0)
+    uv = np.rint(uvf).astype(int)
+    inside = np.all((uv >= 0) & (uv < 200), axis=1)
+    seen = np.zeros(len(pb), dtype=bool)
+    conf_b = meshes["right45"].confidence
+    seen[inside] = conf_b[uv[inside, 1], uv[inside, 0]] > 0.5
+    seen = seen.reshape(z.shape)
+    f = flags["front"]
+    assert (f & spikes & seen).sum() / (spikes & seen).sum() >= 0.95
+    assert not (f & dents).any()
+    good = np.isfinite(z) & ~spikes & ~dents
+    assert (f & good).sum() / good.sum() < 0.005
+    # its samples are all on the sphere; only next to a pair of adjacent dents (no scanner makes
+    # those) is the front view's fitted surface pulled back far enough to flag one
+    assert flags["right45"].sum() / np.isfinite(z).sum() < 0.002
+    fixed = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), FreeSpaceConfig())
+    back = fixed.meshes["front"].points[f & np.isfinite(fixed.meshes["front"].points[..., 2])]
+    assert fixed.refilled["front"] > 0.8 * f.sum()
+    assert np.abs(np.linalg.norm(back - [0.0, 0.0, 1000.0], axis=1) - 90.0).max() < 0.5
+
+
+def test_quadric_target_follows_the_curvature_between_samples() -> None:
+    """ICP's target surface between range samples: the blend of local quadratics stays on a
+    noise-free sphere (r 20 mm, the nose's scale) where bilinear interpolation cuts the chord."""
+    z = sphere_depth(radius=20.0)
+    view = prepare_icp_view(range_to_mesh(z, K, RangeMeshConfig()), RegistrationConfig())
+    assert view.quadric is not None
+    rng = np.random.default_rng(2)
+    uv = rng.uniform(85.0, 114.0, (2000, 2))
+    q, ok = sample_quadrics(view.quadric, uv, K)
+    lin, ok_lin = sample_grid(view.points, uv)
+    ok &= ok_lin
+    err_q = np.abs(np.linalg.norm(q[ok] - [0.0, 0.0, 1000.0], axis=1) - 20.0)
+    err_lin = np.abs(np.linalg.norm(lin[ok] - [0.0, 0.0, 1000.0], axis=1) - 20.0)
+    assert ok.sum() > 1000
+    assert np.median(err_lin) > 0.02 and np.median(err_q) < 0.4 * np.median(err_lin)

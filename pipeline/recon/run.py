@@ -26,6 +26,7 @@ from pipeline.gltf import build_glb
 from pipeline.recon.cache import StageCache, hash_array
 from pipeline.recon.edit import EditConfig, EditResult, boundary_components, close_small_loops, edit_grid
 from pipeline.recon.errors import LandmarkError, ReconstructionError, ViewDataError
+from pipeline.recon.freespace import FreeSpaceConfig, FreeSpaceResult, remove_free_space_spikes
 from pipeline.recon.lift import LiftConfig, lift_landmarks
 from pipeline.recon.merge import MergeConfig, MergeResult, grid_mesh, merge_views
 from pipeline.recon.outputs import ply_bytes
@@ -51,6 +52,7 @@ class ReconConfig:
     range_mesh: RangeMeshConfig = field(default_factory=RangeMeshConfig)
     spikes: SpikeConfig = field(default_factory=SpikeConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    freespace: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     edit: EditConfig = field(default_factory=EditConfig)
     reduce: ReduceConfig = field(default_factory=ReduceConfig)
@@ -226,9 +228,20 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         lambda: register(meshes, lms, T0, K, cfg.registration)))
     assert isinstance(reg, Registration)
     figures["registration"] = reg.report
+    # 3b. cross-view spike test with the registered poses (counted with the stage-2 removals)
+    fs, k_fs, _ = timed("freespace", lambda: cache.run(
+        "freespace", (cfg.freespace, cfg.range_mesh), {"registration": k_reg, **{f"spikes_{n}": k for n, k in
+                                                                                 spike_keys.items()}},
+        lambda: remove_free_space_spikes(meshes, reg.T_final, K, cfg.range_mesh, cfg.freespace)))
+    assert isinstance(fs, FreeSpaceResult)
+    for n in meshes:
+        meshes[n], spike_masks[n] = fs.meshes[n], spike_masks[n] | fs.removed[n]
+        spike_excluded[n] = (spike_excluded[n] | fs.excluded[n]) & ~spike_masks[n]
+        figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),
+                                     "free_space_removed": int(fs.removed[n].sum())})
     # 4. merge
     mr, k_merge, _ = timed("merge", lambda: cache.run(
-        "merge", cfg.merge, {"registration": k_reg, **{f"spikes_{n}": k for n, k in spike_keys.items()}},
+        "merge", cfg.merge, {"registration": k_reg, "freespace": k_fs},
         lambda: _merge_small(merge_views(meshes, reg.T_final, cfg.merge))))
     assert isinstance(mr, MergeResult)
     figures["merge"] = mr.report

@@ -1,0 +1,128 @@
+"""Cross-view spike test after registration (stage 3b): free-space violations.
+
+A stripe scanner's spike is a sample pulled towards its own scanner, off the surface into the air
+in front of it. Another view that sees the same place looked through that air: along its own ray,
+it measured the surface *behind* the spike. So a sample of view A is a spike when, carried into
+view B by the registered poses, it lies in front of B's surface along B's ray by more than
+max(``min_mm``, ``k_sigma`` · σ) measured across the surface (σ: both samples' measured depth
+noise projected on the normal, as in the ICP weights). The test is one-sided: a sample behind B's
+surface is occluded in B or B's own spike is in front of it, and is never flagged. Only where B
+measured the surface well (its local quadratics at all four corners, seen at most
+``max_incidence_deg`` obliquely) is it applied.
+
+Flagged samples are moved along their own ray onto the robust quadratic of their neighbours (the
+spike stage's fit, without the flagged samples) and deleted where that fit has too little support.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.geometry import Intrinsics, apply, invert, project_points
+from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, mesh_from_points
+from pipeline.recon.register import RegistrationConfig, prepare_icp_view, sample_grid, sample_quadrics
+from pipeline.recon.spikes import SpikeConfig, local_fit
+
+F64 = NDArray[np.float64]
+BoolGrid = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FreeSpaceConfig:
+    """enabled: run the test; k_sigma, min_mm: a sample is a spike when it is in front of another
+    view's surface by more than max(min_mm, k_sigma · σ) (mm, across the surface);
+    max_incidence_deg: the other view's surface must be seen at most this obliquely there;
+    target_variance: variance of the other view's fitted surface relative to one sample's."""
+
+    enabled: bool = True
+    k_sigma: float = 3.0
+    min_mm: float = 0.3
+    max_incidence_deg: float = 70.0
+    target_variance: float = 0.2
+
+
+@dataclass
+class FreeSpaceResult:
+    meshes: dict[str, RangeMesh]
+    removed: dict[str, BoolGrid]  # (H, W) per view: samples found in another view's free space
+    refilled: dict[str, int]
+    excluded: dict[str, BoolGrid]  # (H, W) samples left in no triangle by the deletions
+    report: dict[str, object] = field(default_factory=dict)
+
+
+def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
+                          config: FreeSpaceConfig) -> dict[str, BoolGrid]:
+    """(H, W) per view: samples lying in front of another view's surface along that view's rays."""
+    views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
+    cos_min = np.cos(np.radians(config.max_incidence_deg))
+    out: dict[str, BoolGrid] = {}
+    for a, va in views.items():
+        cand = va.usable
+        pa = va.points[cand]
+        sa = va.sigma_mm[cand]
+        pm = apply(T_model_from_scanner[a], pa)
+        flag = np.zeros(len(pa), dtype=bool)
+        for b, vb in views.items():
+            if b == a or vb.quadric is None:
+                continue
+            Tb = T_model_from_scanner[b]
+            pb = apply(invert(Tb), pm)
+            uv = project_points(pb, K)
+            q, ok = sample_quadrics(vb.quadric, uv, K)
+            nb, ok_n = sample_grid(vb.normals, uv)
+            sb, _ = sample_grid(vb.sigma_mm[..., None], uv)
+            ok &= ok_n
+            nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
+            ray_b = pb / pb[:, 2:3]  # (x_n, y_n, 1) of B's ray through the sample
+            gb = np.abs(np.sum(nb * ray_b, axis=1))
+            # A's depth noise across the surface, in B's frame
+            ray_a = ((pa / pa[:, 2:3]) @ T_model_from_scanner[a][:3, :3].T) @ Tb[:3, :3]
+            ga = np.abs(np.sum(nb * ray_a, axis=1))
+            seen = ok & (gb / np.linalg.norm(ray_b, axis=1) > cos_min)
+            # along B's ray, depth in front of B's surface; across the surface: × |n·ray| (ray z = 1)
+            ahead = (q[:, 2] - pb[:, 2]) * gb
+            sigma = np.sqrt((sa * ga) ** 2 + config.target_variance * (sb[:, 0] * gb) ** 2)
+            flag |= seen & (ahead > np.maximum(config.min_mm, config.k_sigma * sigma))
+        grid = np.zeros(cand.shape, dtype=bool)
+        grid[cand] = flag
+        out[a] = grid
+    return out
+
+
+def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
+                             mesh_config: RangeMeshConfig, config: FreeSpaceConfig) -> FreeSpaceResult:
+    """Stage 3b: flag free-space violations with the registered poses and correct them (refill along
+    the sample's ray onto its neighbours' quadratic, or delete)."""
+    if config.enabled:
+        flags = free_space_violations(meshes, T_model_from_scanner, K, config)
+    else:
+        flags = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
+    out: dict[str, RangeMesh] = {}
+    refilled: dict[str, int] = {}
+    excluded: dict[str, BoolGrid] = {}
+    spike_cfg = SpikeConfig()
+    for v, m in meshes.items():
+        f = flags[v]
+        z = m.points[..., 2]
+        valid = np.isfinite(z)
+        if not f.any():
+            out[v], refilled[v], excluded[v] = m, 0, np.zeros_like(f)
+            continue
+        sigma = float(np.nanmedian(m.noise_mm)) if np.isfinite(m.noise_mm).any() else 0.15
+        fit = local_fit(z, valid & ~f, spike_cfg, sigma, only=f)
+        refill = f & (fit.support >= spike_cfg.min_support) & np.isfinite(fit.pred)
+        new = m.points.copy()
+        new[f & ~refill] = np.nan
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(refill, fit.pred / np.where(valid, z, 1.0), 1.0)
+        new = new * scale[..., None]
+        out[v] = mesh_from_points(new, mesh_config, m.noise_mm)
+        refilled[v] = int(refill.sum())
+        # samples of the old mesh that the deletions left in no triangle
+        excluded[v] = (m.confidence > 0) & ~f & np.isfinite(new[..., 2]) & (out[v].confidence == 0)
+    report = {"enabled": config.enabled, **{v: {"removed": int(flags[v].sum()), "refilled": refilled[v],
+                                      "deleted": int(flags[v].sum()) - refilled[v]} for v in meshes}}
+    return FreeSpaceResult(meshes=out, removed=flags, refilled=refilled, excluded=excluded, report=report)
