@@ -39,6 +39,7 @@ class EditConfig:
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
     weak_data_weight: float = 3.0  # × summed confidence: how firmly a patch follows weak measurements
+    weak_border: bool = True  # also fair the weak cells at the outer border (else the border recedes)
 
 
 @dataclass
@@ -135,8 +136,16 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     new = full & ~kept
     hole_lab, n_holes = ndimage.label(new)
     hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
+    border = np.zeros_like(new)
+    if config.weak_border and grid.weak_radius is not None:
+        # weak cells at the outer border are faired with the patches (so the border stays where the
+        # views end) as far as they connect to the surface; they stay measured, not filled
+        border = np.isfinite(grid.weak_radius) & ~full
+        lab_b, _ = ndimage.label(full | border, structure=np.ones((3, 3)))
+        touching = np.unique(lab_b[kept])
+        border &= np.isin(lab_b, touching[touching > 0])
     soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
-    r = fair_fill(r, new, config.fair_order, grid.weak_radius, soft_w)
+    r = fair_fill(r, new | border, config.fair_order, grid.weak_radius, soft_w)
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
@@ -147,6 +156,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     radial = verts[faces].mean(axis=1) - grid.centre
     folded = int(((np.sum(n3 * radial, axis=1) <= 0) & tri_new).sum())
     report: dict[str, object] = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
+              "weak_border_cells_faired": int((border & np.isfinite(r)).sum()),
               "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
               "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
               "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),
