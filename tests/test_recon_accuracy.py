@@ -94,8 +94,9 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # target 0.99: not reached (0.96-0.975 on subjects 1-3), docs/reconstruction.md
-    assert s["removed_fraction"] >= 0.95
+    # target 0.99: not reached (stage 2 with the cross-view free-space test: 0.977-0.988 on
+    # subjects 1-3), docs/reconstruction.md
+    assert s["removed_fraction"] >= 0.975
     assert s["good_removed_fraction"] < 0.01
     # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
     bins = s["by_injected_offset_mm"]
@@ -137,7 +138,10 @@ def test_outputs_and_report(run: tuple[Path, SessionTruth, ReconResult, dict[str
     rep = json.loads((out / "report.json").read_text())
     for stage in ("range_mesh", "spikes", "registration", "merge", "edit", "reduce", "texture"):
         assert stage in rep["figures"]
-    assert {p["stage"] for p in rep["provenance"]} >= {"registration", "merge", "edit", "reduce", "texture"}
+    assert {p["stage"] for p in rep["provenance"]} >= {"registration", "freespace", "merge", "edit", "reduce",
+                                                        "texture"}
+    # the cross-view test's removals are counted with stage 2's
+    assert all(0 < f["free_space_removed"] <= f["removed"] for f in rep["figures"]["spikes"].values())
     md = (out / "report.md").read_text()
     images = [line.split("(")[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
     assert len(images) >= 8 and all((out / p).is_file() for p in images)

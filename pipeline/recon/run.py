@@ -237,8 +237,9 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     for n in meshes:
         meshes[n], spike_masks[n] = fs.meshes[n], spike_masks[n] | fs.removed[n]
         spike_excluded[n] = (spike_excluded[n] | fs.excluded[n]) & ~spike_masks[n]
-        figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),
-                                     "free_space_removed": int(fs.removed[n].sum())})
+        figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),  # stage 2 or free space
+                                     "free_space_removed": int(fs.removed[n].sum()),
+                                     "free_space_refilled": fs.refilled[n]})
     # 4. merge
     mr, k_merge, _ = timed("merge", lambda: cache.run(
         "merge", cfg.merge, {"registration": k_reg, "freespace": k_fs},
