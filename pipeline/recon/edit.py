@@ -39,7 +39,7 @@ class EditConfig:
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
     weak_data_weight: float = 3.0  # × summed confidence: how firmly a patch follows weak measurements
-    weak_border: bool = True  # also fair the weak cells at the outer border (else the border recedes)
+    weak_border: bool = True  # also fair the weak cells at the outer border (needs weak_data_weight > 0)
 
 
 @dataclass
@@ -137,7 +137,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     hole_lab, n_holes = ndimage.label(new)
     hole_sizes = np.bincount(hole_lab.ravel())[1:] * cell_mm2 if n_holes else np.zeros(0)
     border = np.zeros_like(new)
-    if config.weak_border and grid.weak_radius is not None:
+    if config.weak_border and config.weak_data_weight > 0 and grid.weak_radius is not None:
         # weak cells at the outer border are faired with the patches (so the border stays where the
         # views end) as far as they connect to the surface; they stay measured, not filled
         border = np.isfinite(grid.weak_radius) & ~full
