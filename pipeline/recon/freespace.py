@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from pipeline.geometry import Intrinsics, apply, invert, project_points
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, mesh_from_points
-from pipeline.recon.register import RegistrationConfig, prepare_icp_view, sample_grid, sample_quadrics
+from pipeline.recon.register import IcpView, RegistrationConfig, prepare_icp_view, sample_grid, sample_quadrics
 from pipeline.recon.spikes import SpikeConfig, local_fit
 
 F64 = NDArray[np.float64]
@@ -54,9 +54,11 @@ class FreeSpaceResult:
 
 
 def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
-                          config: FreeSpaceConfig) -> dict[str, BoolGrid]:
-    """(H, W) per view: samples lying in front of another view's surface along that view's rays."""
-    views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
+                          config: FreeSpaceConfig, views: dict[str, IcpView] | None = None) -> dict[str, BoolGrid]:
+    """(H, W) per view: samples lying in front of another view's surface along that view's rays.
+    ``views``: the meshes prepared as for ICP (`register.prepare_icp_view`), if at hand."""
+    if views is None:
+        views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
     cos_min = np.cos(np.radians(config.max_incidence_deg))
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
@@ -93,11 +95,13 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
 
 
 def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
-                             mesh_config: RangeMeshConfig, config: FreeSpaceConfig) -> FreeSpaceResult:
+                             mesh_config: RangeMeshConfig, config: FreeSpaceConfig,
+                             views: dict[str, IcpView] | None = None) -> FreeSpaceResult:
     """Stage 3b: flag free-space violations with the registered poses and correct them (refill along
-    the sample's ray onto its neighbours' quadratic, or delete)."""
+    the sample's ray onto its neighbours' quadratic, or delete). ``views`` as for
+    `free_space_violations`."""
     if config.enabled:
-        flags = free_space_violations(meshes, T_model_from_scanner, K, config)
+        flags = free_space_violations(meshes, T_model_from_scanner, K, config, views)
     else:
         flags = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
     out: dict[str, RangeMesh] = {}

@@ -571,8 +571,8 @@ def robust_weights(z: F64, loss: str, c: float) -> F64:
     raise RegistrationError(f"registration.icp_loss must be 'tukey', 'cauchy' or 'huber', got {loss!r}")
 
 
-def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
-              config: RegistrationConfig) -> tuple[dict[str, F64], dict[str, object]]:
+def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics, config: RegistrationConfig,
+              views: dict[str, IcpView] | None = None) -> tuple[dict[str, F64], dict[str, object]]:
     """Point-to-plane ICP of all views at once: the reference is fixed, the others move together.
 
     Each residual is weighted by its inverse variance (both samples' measured depth noise projected
@@ -582,7 +582,8 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
     free = [v for v in names if v != config.reference]
     col = {v: 6 * i for i, v in enumerate(free)}
     T = {v: T0[v].copy() for v in names}
-    views = {v: prepare_icp_view(meshes[v], config) for v in names}
+    if views is None:  # else prepared by the caller, who needs them again (the free-space test)
+        views = {v: prepare_icp_view(meshes[v], config) for v in names}
     pairs = [(a, b) for a in names for b in names if a != b
              and (config.icp_pairs == "all" or config.reference in (a, b))]
     reject = config.icp_reject_mm
@@ -657,11 +658,13 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics,
 
 
 def register(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, dict[str, tuple[float, float]]],
-             T_turntable: dict[str, F64], K: Intrinsics, config: RegistrationConfig) -> Registration:
-    """Stage 3: landmark (Powell, Eq. 1–3) then joint point-to-plane ICP. Poses are model_from_scanner."""
+             T_turntable: dict[str, F64], K: Intrinsics, config: RegistrationConfig,
+             icp_views: dict[str, IcpView] | None = None) -> Registration:
+    """Stage 3: landmark (Powell, Eq. 1–3) then joint point-to-plane ICP. Poses are model_from_scanner.
+    ``icp_views``: the views prepared for ICP (`prepare_icp_view` with this config), if at hand."""
     T_lm, rep_lm, T_alone = register_landmarks(meshes, landmarks_rgb, T_turntable, config)
     if config.icp:
-        T_fin, rep_icp = icp_joint(meshes, T_lm, K, config)
+        T_fin, rep_icp = icp_joint(meshes, T_lm, K, config, icp_views)
     else:
         T_fin, rep_icp = T_lm, {}
     lm_model = {v: {k: apply(T_fin[v], p[None])[0]

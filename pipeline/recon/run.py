@@ -32,7 +32,7 @@ from pipeline.recon.merge import MergeConfig, MergeResult, grid_mesh, merge_view
 from pipeline.recon.outputs import ply_bytes
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
-from pipeline.recon.register import Registration, RegistrationConfig, register
+from pipeline.recon.register import IcpView, Registration, RegistrationConfig, prepare_icp_view, register
 from pipeline.recon.spikes import SpikeConfig, SpikeResult, remove_spikes
 from pipeline.recon.texture import TextureConfig, TextureResult, ViewImage, build_texture
 from pipeline.session_format import Session
@@ -221,18 +221,27 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     T0 = {v.name: invert(T_scanner_from_model(v.angle_deg, np.asarray(cal.axis_point_mm),
                                                 np.asarray(cal.axis_direction))) for v in views}
     lms = {v.name: v.landmarks for v in views}
+    # the per-view surfaces ICP and the free-space test both use, prepared once if either runs
+    icp_views: dict[str, IcpView] = {}
+
+    def prepared() -> dict[str, IcpView]:
+        if not icp_views:
+            icp_views.update({n: prepare_icp_view(m, cfg.registration) for n, m in meshes.items()})
+        return icp_views
+
     reg, k_reg, _ = timed("registration", lambda: cache.run(
         "registration", cfg.registration,
         {**{f"spikes_{n}": k for n, k in spike_keys.items()}, "landmarks": _json_hash(lms),
          "angles": _json_hash({v.name: v.angle_deg for v in views}), "calibration": cal_hash},
-        lambda: register(meshes, lms, T0, K, cfg.registration)))
+        lambda: register(meshes, lms, T0, K, cfg.registration, prepared() if cfg.registration.icp else None)))
     assert isinstance(reg, Registration)
     figures["registration"] = reg.report
     # 3b. cross-view spike test with the registered poses (counted with the stage-2 removals)
     fs, k_fs, _ = timed("freespace", lambda: cache.run(
         "freespace", (cfg.freespace, cfg.range_mesh), {"registration": k_reg, **{f"spikes_{n}": k for n, k in
                                                                                  spike_keys.items()}},
-        lambda: remove_free_space_spikes(meshes, reg.T_final, K, cfg.range_mesh, cfg.freespace)))
+        lambda: remove_free_space_spikes(meshes, reg.T_final, K, cfg.range_mesh, cfg.freespace,
+                                         prepared() if cfg.freespace.enabled else None)))
     assert isinstance(fs, FreeSpaceResult)
     for n in meshes:
         meshes[n], spike_masks[n] = fs.meshes[n], spike_masks[n] | fs.removed[n]
