@@ -72,6 +72,8 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
                 continue
             Tb = T_model_from_scanner[b]
             pb = apply(invert(Tb), pm)
+            front = pb[:, 2] > 1.0  # in front of B's scanner (only such points project into its image)
+            pb[~front] = [0.0, 0.0, 1.0]
             uv = project_points(pb, K)
             q, ok = sample_quadrics(vb.quadric, uv, K)
             nb, ok_n = sample_grid(vb.normals, uv)
@@ -83,7 +85,7 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
             # A's depth noise across the surface, in B's frame
             ray_a = ((pa / pa[:, 2:3]) @ T_model_from_scanner[a][:3, :3].T) @ Tb[:3, :3]
             ga = np.abs(np.sum(nb * ray_a, axis=1))
-            seen = ok & (gb / np.linalg.norm(ray_b, axis=1) > cos_min)
+            seen = ok & front & (gb / np.linalg.norm(ray_b, axis=1) > cos_min)
             # along B's ray, depth in front of B's surface; across the surface: × |n·ray| (ray z = 1)
             ahead = (q[:, 2] - pb[:, 2]) * gb
             sigma = np.sqrt((sa * ga) ** 2 + config.target_variance * (sb[:, 0] * gb) ** 2)
