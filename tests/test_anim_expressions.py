@@ -113,8 +113,10 @@ def test_mirrored_activations_give_mirrored_motion() -> None:
     rng = np.random.default_rng(7)
     act = rng.uniform(0, 0.8, len(MUSCLE_NAMES))
     act_m = np.array([act[MUSCLE_INDEX[mirror_muscle(n)]] for n in MUSCLE_NAMES])
-    a = run_to_equilibrium(face, act, 0.3, max_steps=300, speed_mm_s=0.2)
-    b = run_to_equilibrium(face, act_m, 0.3, max_steps=300, speed_mm_s=0.2)
+    # converged well below the 0.1 mm criterion, so the comparison tests the model, not where two
+    # runs happened to stop (with 0.2 mm/s the nostrils' slow settling left 0.1 mm between them)
+    a = run_to_equilibrium(face, act, 0.3, max_steps=400, speed_mm_s=0.05)
+    b = run_to_equilibrium(face, act_m, 0.3, max_steps=400, speed_mm_s=0.05)
     nv = face.skin.nv
     wm = np.empty(nv, dtype=np.int64)
     wm[face.skin.weld] = face.skin.weld[mirror]          # welded vertex -> welded mirror vertex
