@@ -10,7 +10,7 @@ from pipeline.recon.edit import fair_fill
 from pipeline.recon.merge import MergeConfig, adaptive_quadrics, eval_quadrics, fit_quadrics, merge_views
 from pipeline.recon.rangemesh import RangeMeshConfig, mesh_from_points
 
-# a 200×200 range camera with a 1.34 mm pixel pitch at 1000 mm (the scanner's)
+# a 200×200 range camera with a 1.34 mm pixel pitch at 1000 mm (finer than the simulated scanner's 2.1 mm)
 K = Intrinsics(1000.0 / 1.34, 1000.0 / 1.34, 99.5, 99.5)
 
 

@@ -8,7 +8,7 @@ the weights fall to zero at every view's border (distance to a missing sample) a
 incidence, the views blend with no step or crack at the seams. The resampling uses the shared
 renderer (pipeline.render) with the grid as a pinhole image: pixel ↔ (φ, ψ), depth ↔ radius.
 
-The renderer interpolates each view linearly between its samples (1.34 mm apart), which cuts
+The renderer interpolates each view linearly between its samples (≈ 2 mm apart), which cuts
 every curved feature short by the chord's sag. So each cell's radius is then moved onto a local
 quadric of that view's depth image instead (``resample="quadric"``): a 3×3 fit (nearly
 interpolating, for lip, lid and nostril rims) blended into a 5×5 fit (which also averages the
