@@ -8,6 +8,7 @@ does that); without them those two tests are skipped."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import struct
 import subprocess
@@ -25,6 +26,9 @@ from station.cli import main
 from tests.test_anim_fixtures import save_test_model
 
 NODE_MODULES = Path(__file__).resolve().parents[1] / ".venv" / "node" / "node_modules"
+# a Python with Blender's bpy module (bash .ci/setup makes one when it can); FACESCAN_BLENDER_PYTHON overrides
+BLENDER_PYTHON = Path(os.environ.get("FACESCAN_BLENDER_PYTHON",
+                                     Path(__file__).resolve().parents[1] / ".venv" / "blender" / "bin" / "python"))
 
 VALIDATE_JS = """
 const fs = require('fs');
@@ -88,6 +92,17 @@ def three_js_load(glb: Path, tmp: Path) -> dict[str, Any]:
     out = subprocess.run([node, str(script), str(NODE_MODULES), str(glb)], capture_output=True, text=True,
                          timeout=60, check=True)
     loaded: dict[str, Any] = json.loads(out.stdout)
+    return loaded
+
+
+def blender_import(glb: Path) -> dict[str, Any]:
+    """What Blender's own glTF importer makes of ``glb``; skips the test without a bpy Python."""
+    if not BLENDER_PYTHON.exists():
+        pytest.skip(f"no Python with Blender's bpy at {BLENDER_PYTHON} (bash .ci/setup makes one when it can)")
+    out = subprocess.run([str(BLENDER_PYTHON), str(Path(__file__).with_name("blender_import_glb.py")), str(glb)],
+                         capture_output=True, text=True, timeout=300, check=True)
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("BLENDER_JSON"))
+    loaded: dict[str, Any] = json.loads(line[len("BLENDER_JSON"):])
     return loaded
 
 
@@ -180,6 +195,23 @@ def test_glb_loads_in_three_js(result: tuple[Path, dict[str, object]], tmp_path:
     assert track["name"].endswith(".morphTargetInfluences")
     assert track["values"] == track["keys"] * mesh["morph_targets"]
     assert anim["duration"] == pytest.approx(summary["timeline"]["duration_s"], abs=0.05)  # type: ignore[index]
+
+
+@pytest.mark.slow
+def test_glb_imports_in_blender(result: tuple[Path, dict[str, object]]) -> None:
+    root, summary = result
+    doc, _ = read_glb((root / "out" / "face_animated.glb").read_bytes())
+    got = blender_import(root / "out" / "face_animated.glb")
+    assert got["result"] == ["FINISHED"]
+    (mesh,) = got["meshes"]
+    prim = doc["meshes"][0]["primitives"][0]
+    assert mesh["polygons"] == doc["accessors"][prim["indices"]]["count"] // 3
+    assert mesh["uv_layers"] == 1 and len(mesh["images"]) == 1
+    # Blender turns every morph target into a shape key, after its "Basis"
+    assert mesh["shape_keys"] == ["Basis", *doc["meshes"][0]["extras"]["targetNames"]]
+    (action,) = got["actions"]
+    fps = 24.0   # Blender's default scene rate, at which the importer keys the timeline
+    assert action["frames"][1] / fps == pytest.approx(summary["timeline"]["duration_s"], abs=0.1)  # type: ignore[index]
 
 
 @pytest.mark.slow
