@@ -8,19 +8,62 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+from numpy.typing import NDArray
 
-from pipeline.anim.dynamics import ImplicitEuler, Prefactored, Springs, SymplecticEuler, stable_symplectic_dt
+from pipeline.anim.dynamics import (
+    DEGENERATE_FRACTION,
+    ImplicitEuler,
+    Prefactored,
+    Springs,
+    SymplecticEuler,
+    corner_tets,
+    guarded_elements,
+    inverted_elements,
+    stable_symplectic_dt,
+)
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face, build_face
 from pipeline.anim.facs import controls_at, controls_from_aus, parse_timeline
 from pipeline.anim.simulate import EQUILIBRIUM_MM, FRAME_S, run_to_equilibrium
+from pipeline.anim.skin import tet_volumes
 from tests.test_anim_fixtures import small_face
+
+F64 = NDArray[np.float64]
 
 
 @pytest.fixture(scope="module")
 def face() -> Face:
     v, f, lm, _ = small_face(False, 1500)
     return build_face(v, f, lm)
+
+
+@pytest.fixture(scope="module")
+def skewed_face() -> Face:
+    """The test face with a tissue depth that jumps between 1.2 and 7.7 mm over a few millimetres (the
+    philtrum prism of the seed 1 reconstruction that inverted had depths 1.2 / 7.7 / 1.25 mm), so
+    many prisms are skewed and one of their split tetrahedra falls under the volume term's sliver cut."""
+    import pipeline.anim.face as face_mod
+
+    v, f, lm, _ = small_face(False, 1500)
+    table = face_mod.interpolate_depth
+
+    def jumpy(vertices: F64, points: F64, depths: F64, power: float = 2.0) -> F64:
+        d = table(vertices, points, depths, power)
+        wave = np.sin(vertices[:, 0] / 3.0) * np.sin(vertices[:, 1] / 3.0)
+        return np.where(wave > 0.3, 1.2, np.maximum(d, 7.7))
+
+    face_mod.interpolate_depth = jumpy
+    try:
+        return build_face(v, f, lm)
+    finally:
+        face_mod.interpolate_depth = table
+
+
+def _sliver_split(face: Face) -> np.ndarray:
+    """(2, M) elements with a split tetrahedron under the volume term's sliver cut."""
+    m = len(face.skin.surface_faces)
+    v0 = tet_volumes(face.skin.rest, face.skin.tets).reshape(2, 6, m)
+    return np.asarray((v0 <= DEGENERATE_FRACTION * np.median(np.abs(v0))).any(1))
 
 
 def _check(face: Face, sim: ImplicitEuler) -> None:
@@ -41,7 +84,7 @@ def test_random_activations_stay_sane_and_come_to_rest(face: Face) -> None:
         for _ in range(40):
             peak = max(peak, sim.step().kinetic_energy_uJ)
             _check(face, sim)
-        assert face.inverted(sim.x) == 0
+            assert face.inverted(sim.x) == 0
         sim.set_controls(np.zeros(23), 0.0)
         kes = []
         for _ in range(90):
@@ -65,6 +108,66 @@ def test_random_timeline_is_stable(face: Face) -> None:
         sim.step()
         _check(face, sim)
     assert face.inverted(sim.x) == 0
+
+
+@pytest.mark.slow
+def test_skewed_prisms_never_invert(skewed_face: Face) -> None:
+    """Random full-strength activations on the face with skewed prisms: no guarded element inverts in
+    any frame, also not by the old mean-volume count, and the elements with a sliver split tetrahedron
+    (unguarded by the volume term before) are guarded."""
+    face = skewed_face
+    valid, guard = guarded_elements(face)
+    skew = _sliver_split(face) & guard
+    assert skew.sum() >= 20, "the test face must have skewed prisms"
+    m = len(face.skin.surface_faces)
+    v0 = tet_volumes(face.skin.rest, face.skin.tets).reshape(2, 6, m).sum(1)
+    rng = np.random.default_rng(7)
+    for act, jaw in [(np.ones(23), 1.0), (rng.uniform(0, 1, 23), float(rng.uniform()))]:
+        sim = ImplicitEuler(face, FRAME_S)
+        sim.set_controls(act, jaw)
+        for _ in range(30):
+            sim.step()
+            _check(face, sim)
+            assert face.inverted(sim.x) == 0
+        mean = tet_volumes(sim.x, face.skin.tets).reshape(2, 6, m).sum(1)
+        assert not ((mean <= 0) & (v0 > 0) & guard).any()
+
+
+def test_the_count_and_the_solver_share_one_definition(face: Face) -> None:
+    """Face.inverted counts exactly the elements whose guarded corners the solver's energy rejects:
+    random states, and one state with a single element's inner node pushed through its outer triangle."""
+    springs = Springs(face)
+    guard = guarded_elements(face)[1]
+    none = np.zeros(len(springs.C0), dtype=bool)
+    rng = np.random.default_rng(4)
+    for sigma in (0.05, 0.4, 1.0):
+        x = face.skin.rest + rng.normal(0.0, sigma, face.skin.rest.shape)
+        n_inv = face.inverted(x)
+        assert n_inv == int((inverted_elements(face, x) & guard).sum())
+        assert (springs.elastic(x, none)[0] == np.inf) == (n_inv > 0)
+    s, k = np.argwhere(guard)[0]
+    c = corner_tets(face.skin.surface_faces, face.skin.nv)[s, 0, k]        # inner corner a: (a, b, c, A)
+    x = face.skin.rest.copy()
+    x[c[0]] = x[c[3]] + (x[c[3]] - x[c[0]])                                  # a reflected through A
+    assert face.inverted(x) >= 1 and springs.elastic(x, none)[0] == np.inf
+    assert np.isfinite(springs.elastic(x)[0])                               # without the check: finite
+
+
+def test_corner_test_sees_a_skewed_prism_the_sliver_cut_missed() -> None:
+    """One prism with depths 1.2 / 7.7 / 1.25 mm: a split tetrahedron is a sliver (skipped by the volume
+    term); squashing the prism so that its mean volume turns negative inverts a corner."""
+    tri = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    depth = np.array([1.2, 7.7, 1.25])
+    inner = tri - depth[:, None] * np.array([0.0, 0.0, 1.0]) + np.array([[0.0, 0.0, 0.0], [-3.0, 0.5, 0.0],
+                                                                       [0.0, 0.0, 0.0]])
+    x = np.concatenate([tri, 0.5 * (tri + inner), inner])       # epidermis, dermis, hypodermis
+    f = np.array([[0, 1, 2]])
+    corners = corner_tets(f, 3).reshape(-1, 4)
+    assert (tet_volumes(x, corners) > 0).all()
+    y = x.copy()
+    y[7] = y[1] + np.array([0.0, 0.0, 0.6])                     # the deep node pushed above the surface
+    y[4] = 0.5 * (y[1] + y[7])
+    assert (tet_volumes(y, corners) <= 0).any()
 
 
 def test_out_of_range_controls_are_clipped(face: Face) -> None:
@@ -104,7 +207,7 @@ def test_elastic_gradient_is_the_derivative_of_the_energy(face: Face) -> None:
     rng = np.random.default_rng(3)
     x = face.skin.rest + rng.normal(0.0, 0.15, face.skin.rest.shape)
     _, g = springs.elastic(x)
-    ratio = springs.last_ratio
+    ratio = tet_volumes(x, springs.tets) / springs.V0
     assert (ratio > 1.0).any() and (ratio < 1.0).any()
     for _ in range(3):
         u = rng.normal(size=x.shape)
@@ -118,24 +221,22 @@ def test_elastic_gradient_is_the_derivative_of_the_energy(face: Face) -> None:
     normal = np.cross(y[t[1]] - y[t[0]], y[t[2]] - y[t[0]])
     normal /= np.linalg.norm(normal)
     y[t[3]] -= 0.97 * float(apex @ normal) * normal
-    springs.elastic(y)
-    assert 0.0 < springs.last_ratio[0] < 0.1
+    assert 0.0 < tet_volumes(y, springs.tets[:1])[0] / springs.V0[0] < 0.1
     u = np.zeros_like(y)
     u[t[3]] = normal
     fd = (springs.elastic(y + 1e-6 * u)[0] - springs.elastic(y - 1e-6 * u)[0]) / 2e-6
     assert fd == pytest.approx(float((springs.elastic(y)[1] * u).sum()), rel=1e-5)
-
-
-def test_inverting_a_tissue_element_has_infinite_energy(face: Face) -> None:
-    springs = Springs(face)
-    k = int(np.nonzero(springs.tissue)[0][0])
-    t = springs.tets[k]
-    x = face.skin.rest.copy()
-    x[t[3]] = x[t[0]] - (x[t[3]] - x[t[0]])            # apex reflected through the base vertex
-    none = np.zeros(len(springs.V0), dtype=bool)
-    assert springs.inverts(x, none)
-    assert springs.elastic(x, none)[0] == np.inf
-    assert np.isfinite(springs.elastic(x)[0])              # without the check the energy is finite
+    # one guarded corner squeezed into the inversion barrier (V/V0 = 0.03)
+    c = springs.corners[0]
+    y = face.skin.rest.copy()
+    normal = np.cross(y[c[1]] - y[c[0]], y[c[2]] - y[c[0]])
+    normal /= np.linalg.norm(normal)
+    y[c[3]] -= 0.97 * float((y[c[3]] - y[c[0]]) @ normal) * normal
+    springs.elastic(y)
+    assert springs.last_ratio[0] == pytest.approx(0.03)
+    for u in (rng.normal(size=y.shape), np.where(np.arange(face.n)[:, None] == c[3], normal, 0.0)):
+        fd = (springs.elastic(y + 1e-7 * u)[0] - springs.elastic(y - 1e-7 * u)[0]) / 2e-7
+        assert fd == pytest.approx(float((springs.elastic(y)[1] * u).sum()), rel=1e-5)
 
 
 def test_prefactored_solve_equals_a_direct_sparse_solve(face: Face) -> None:

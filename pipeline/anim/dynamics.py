@@ -18,7 +18,15 @@ Solvers (time step h, s):
   per iteration when the first trial is accepted). With one iteration per frame the curvature pairs
   are kept from frame to frame, so the frames together converge like one long L-BFGS run.
 The inner loops (spring + volume energy and gradient, the LDLᵀ solves, the skull tests) are compiled
-in :mod:`pipeline.anim.kernels`; a volume-only inversion test precedes every line-search evaluation.
+in :mod:`pipeline.anim.kernels`; an inversion test precedes every line-search evaluation.
+
+Element inversion (one definition, :func:`inverted_elements`, used by the solver and by every count):
+a prismatic element (one per surface triangle and slab) is inverted when one of its six corner
+tetrahedra (a corner node and its three edge neighbours, i.e. the wedge's corner Jacobians) has a
+non-positive volume. Corner tetrahedra are as thick as the tissue at that corner, so unlike the
+tetrahedra of a prism's split they are never slivers of a merely skewed prism (depths 1.2 / 7.7 /
+1.25 mm left one split tetrahedron of a philtrum prism under the volume term's sliver cut, and with
+it unguarded). Every tissue element whose corners are positive at rest is guarded.
 After each step nodes inside the skull are pulled back along their path and their velocity is zeroed;
 they become contact nodes, and the next step's search directions have no into-bone component there
 (an active set: without it the solver pushed the same nodes in every frame, a limit cycle).
@@ -41,14 +49,60 @@ from pipeline.anim.skin import tet_volumes
 from pipeline.anim.skull import JAW_MAX_DEG
 
 F64 = NDArray[np.float64]
+_Cache = tuple[F64, float, F64, NDArray[np.bool_]]   # positions, elastic energy, gradient, exempt corners
 
 N_MUSCLES = len(MUSCLES)
-NEAR_FLAT = 0.05             # elements flatter than this at a step's start may pass through flat
 JAW_SPEED_DEG_S = 120.0      # fastest jaw rotation (full AU27 opening in 0.1 s)
 CONTACT_MN_PER_MM = 200.0    # skull contact penalty per node (the projection afterwards is the guarantee)
 CONTACT_RADIUS = 1.5         # nodes within this normalised bone radius are contact candidates
-DEGENERATE_FRACTION = 0.05   # tetrahedra below this fraction of the median rest volume are slivers
+DEGENERATE_FRACTION = 0.05   # volume-term tetrahedra below this fraction of the median rest volume are slivers
+CORNER_QUALITY = 0.02        # guarded elements: every corner's scaled Jacobian 6V/(|u||v||w|) at rest above this
+BARRIER_RATIO = 0.1          # the inversion barrier acts on corners compressed below this fraction of rest
+CORNER_STEP_FLOOR = 0.5      # one iteration may shrink a guarded corner's volume to no less than this fraction
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
+
+
+def corner_tets(faces: NDArray[np.int64], nv: int) -> NDArray[np.int64]:
+    """Corner tetrahedra (2, 6, M, 4) of the prismatic elements of triangles ``faces`` (M, 3) whose
+    vertices are numbered on ``nv`` per layer: slab 0 spans epidermis→dermis, slab 1 dermis→hypodermis;
+    corners 0–2 at the inner nodes a, b, c, 3–5 at the outer A, B, C. Each is ordered so that its
+    volume is positive for a prism whose outer triangle is counter-clockwise seen from outside."""
+    out = np.empty((2, 6, len(faces), 4), dtype=np.int64)
+    for s in range(2):
+        a, b, c = (faces[:, k] + (s + 1) * nv for k in range(3))
+        A, B, C = (faces[:, k] + s * nv for k in range(3))
+        for k, t in enumerate(((a, b, c, A), (b, c, a, B), (c, a, b, C), (A, C, B, a), (B, A, C, b), (C, B, A, c))):
+            out[s, k] = np.stack(t, 1)
+    return out
+
+
+def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Which prismatic elements (2, M) are valid at rest, and which of those the solver guards.
+
+    Valid: every corner tetrahedron's scaled Jacobian 6V/(|u||v||w|) (1 for orthogonal edges, shape
+    only, no volume scale) is above CORNER_QUALITY. Guarded: valid tissue, not cut by the lip line and
+    touching no prescribed node. The few invalid ones are corners the fold repair tilted nearly flat
+    (a barrier there would be as stiff as 1/V0)."""
+    s = face.skin
+    m = len(s.surface_faces)
+    c = corner_tets(s.surface_faces, s.nv).reshape(-1, 4)
+    x = s.rest
+    edges = np.prod([np.linalg.norm(x[c[:, k]] - x[c[:, 0]], axis=1) for k in (1, 2, 3)], axis=0)
+    quality = 6.0 * tet_volumes(x, c) / np.maximum(edges, 1e-12)
+    valid = (quality.reshape(2, 6, m) > CORNER_QUALITY).all(1)
+    cut = (face.tet_scale != 1.0).reshape(2, 6, m).any(1)
+    return valid, valid & ~cut & ~face.prescribed_elements()
+
+
+def inverted_elements(face: Face, x: F64) -> NDArray[np.bool_]:
+    """(2, M) elements valid at rest with a corner tetrahedron of non-positive volume at positions x
+    (n, 3) mm. Tissue inversions are ``inverted_elements(face, x) & guarded_elements(face)[1]``."""
+    s = face.skin
+    m = len(s.surface_faces)
+    valid = guarded_elements(face)[0]
+    out: NDArray[np.bool_] = valid & (tet_volumes(x, corner_tets(s.surface_faces, s.nv).reshape(-1, 4))
+                                      .reshape(2, 6, m) <= 0).any(1)
+    return out
 
 
 @dataclass
@@ -77,9 +131,9 @@ class Springs:
         self.tn = face.attach_node
         self.tk = face.attach_k
         self.tkn = face.attach_kn
-        # Volume term (Lee, Terzopoulos & Waters 1995 keep tissue volume too): per tetrahedron
-        # ½ κ|V0| (V/V0 − 1)²; a trial that would invert a tissue tetrahedron gets infinite energy, so
-        # no accepted step inverts one.
+        # Volume term (Lee, Terzopoulos & Waters 1995 keep tissue volume too): per tetrahedron of both
+        # prism splits ½ κ|V0| (V/V0 − 1)². Its slivers carry no term (their 1/V0 stiffness would make
+        # the frame step stiff); inversion is guarded separately, on the corner tetrahedra.
         V0 = tet_volumes(s.rest, s.tets)
         keep = DEGENERATE_FRACTION * np.median(np.abs(V0)) < V0   # slivers and folds at rest: skipped
         t = s.tets[keep]
@@ -87,19 +141,25 @@ class Springs:
         self.V0 = V0[keep]
         # each prism is split twice (mirror symmetry), so each tetrahedron carries half the term
         self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
-        # tetrahedra that must never invert: tissue (not cut by the lip line) with no prescribed node
-        self.tissue = (face.tet_scale[keep] == 1.0) & ~face.kinematic[t].any(1)
+        # corner tetrahedra of the guarded tissue elements: no accepted trial makes one non-positive
+        corners = corner_tets(s.surface_faces, s.nv)
+        guard = np.broadcast_to(guarded_elements(face)[1][:, None, :], corners.shape[:3])
+        self.corners = np.ascontiguousarray(corners[guard], dtype=np.int64)
+        self.C0 = tet_volumes(s.rest, self.corners)
+        # barrier weight κ C0 (κ of the corner's slab), the volume term's scale
+        self.kb = face.volume_kpa[self.corners.max(1) // s.nv] * self.C0
+        self.all_corners = np.ones(len(self.C0), dtype=bool)
+        self.last_ratio = np.ones(len(self.C0))   # V/V0 per guarded corner at the last evaluation
+        self.last_hdiag = np.zeros(self.n)         # barrier stiffness per node at the last finite one
         self.e0 = np.ascontiguousarray(e[:, 0], dtype=np.int64)
         self.e1 = np.ascontiguousarray(e[:, 1], dtype=np.int64)
         self.tets = np.ascontiguousarray(t, dtype=np.int64)
-        self.last_ratio = np.ones(len(t))   # V/V0 per tetrahedron at the last evaluation
         self.last_tension = np.zeros(m)     # spring tensions (mN) at the last evaluation
 
-    def energy_grad(self, x: F64, tether: tuple[F64, F64],
-                    exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
+    def energy_grad(self, x: F64, tether: tuple[F64, F64]) -> tuple[float, F64, F64]:
         """Elastic energy (µJ), gradient (n, 3) mN, and spring tensions (S,) mN at positions x,
         bone tethers included."""
-        e, g = self.elastic(x, exempt)
+        e, g = self.elastic(x)
         e_t, g_t = self.tether(x, tether)
         return e + e_t, g + g_t, self.last_tension
 
@@ -113,26 +173,35 @@ class Springs:
         e = float(0.5 * (self.tk * np.einsum("ij,ij->i", r, r)).sum() + 0.5 * ((self.tkn - self.tk) * rn * rn).sum())
         return e, g
 
-    def elastic(self, x: F64, exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64]:
-        """Spring and volume energy (µJ) and gradient (n, 3) mN at x; ``inf`` when a tissue
-        tetrahedron not in ``exempt`` is inverted. Sets ``last_ratio`` (V/V0) and ``last_tension``.
+    def elastic(self, x: F64, exempt: NDArray[np.bool_] | None = None,
+                floor: F64 | None = None) -> tuple[float, F64]:
+        """Spring, volume and inversion-barrier energy (µJ) and gradient (n, 3) mN at x. With ``exempt``
+        (per guarded corner) it is ``inf`` when a guarded corner not in ``exempt`` has V/V0 ≤ 0 or
+        ≤ its ``floor``, and the exempt corners carry no barrier (they may recover); without it
+        inverted corners just carry none. Sets ``last_tension`` and ``last_ratio`` (V/V0 per corner,
+        exempt ones not set).
 
-        One compiled pass over springs and tetrahedra (:func:`pipeline.anim.kernels.elastic_energy_grad`);
+        One compiled pass over corners, springs and tetrahedra (:func:`pipeline.anim.kernels.elastic_energy_grad`);
         fresh output arrays each call, because the solver keeps the last ones of an accepted state."""
         g = np.empty_like(x)
         self.last_tension = np.empty(len(self.d))
-        self.last_ratio = np.empty(len(self.V0))
-        check = self.tissue if exempt is None else self.tissue & ~exempt
-        e, inverted = kernels.elastic_energy_grad(np.ascontiguousarray(x), self.e0, self.e1, self.d, self.k0,
-                                                  self.a2, self.tets, self.V0, self.kv, check,
-                                                  exempt is not None, g, self.last_tension, self.last_ratio)
-        if inverted:
-            return np.inf, np.zeros_like(x)   # a newly inverted element: the line search backs off
+        self.last_ratio = np.zeros(len(self.C0))
+        h = np.empty(len(x))
+        active = self.all_corners if exempt is None else ~exempt
+        e = kernels.elastic_energy_grad(np.ascontiguousarray(x), self.e0, self.e1, self.d, self.k0,
+                                        self.a2, self.tets, self.V0, self.kv, self.corners, self.C0, self.kb,
+                                        BARRIER_RATIO, active, self.C0 if floor is None else floor,
+                                        exempt is not None, g, self.last_tension, self.last_ratio, h)
+        if not np.isfinite(e):
+            return np.inf, np.zeros_like(x)   # a guarded element would invert: the line search backs off
+        self.last_hdiag = h
         return float(e), g
 
-    def inverts(self, x: F64, exempt: NDArray[np.bool_]) -> bool:
-        """Whether a tissue tetrahedron not in ``exempt`` is inverted at x (volumes only)."""
-        return bool(kernels.any_inverted(np.ascontiguousarray(x), self.tets, self.V0, self.tissue & ~exempt))
+    def corner_ratios(self, x: F64) -> F64:
+        """V/V0 of the guarded corner tetrahedra at x."""
+        out = np.empty(len(self.C0))
+        kernels.volume_ratios(np.ascontiguousarray(x), self.corners, self.C0, out)
+        return out
 
     def laplacian(self) -> sp.csr_matrix:
         """Σ (k0/d) (e_i − e_j)(e_i − e_j)ᵀ + tether diagonal: the rest stiffness, per coordinate."""
@@ -314,6 +383,7 @@ class ImplicitEuler(_Solver):
         h = self.dt
         self.minert = (1.0 + h * self.c) * self.m / h**2          # (n,) kg/s²
         A = self.springs.laplacian() + sp.diags(self.minert)
+        self.a_diag = A.diagonal()
         self.fi = np.nonzero(self.free)[0]
         self.h0 = Prefactored(A, self.fi)
         self.max_iterations = max_iterations
@@ -324,36 +394,47 @@ class ImplicitEuler(_Solver):
         # (the elastic Hessian changes little between frames, the inertia term not at all)
         self._pairs: tuple[list[F64], list[F64]] = ([], [])
         self.static_residual = np.zeros_like(self.x)
-        # elastic energy, gradient and V/V0 at self.x (valid while self.x is unchanged)
-        self._cache: tuple[F64, float, F64, F64] | None = None
-        self._last: tuple[F64, float, F64, F64] = (self.x, np.nan, self.x, self.springs.last_ratio)
+        # elastic energy and gradient at self.x with the exempt corners they were evaluated with
+        # (valid while self.x is unchanged)
+        self._cache: _Cache | None = None
+        self._last: _Cache = (self.x, np.nan, self.x, ~self.springs.all_corners)
 
     def _apply_h0(self, q: F64) -> F64:
-        return self.h0.solve(q)
+        """S A⁻¹ S q with S = diag(1/√(1 + h_b/A_ii)): the prefactored inverse with the stiffness of the
+        active inversion barriers (h_b, per node at the last evaluation) put back on its diagonal,
+        symmetric positive definite, so barrier nodes are not sent into the wall by A⁻¹ alone. Only
+        with several iterations per frame: playback keeps its curvature pairs across frames, and a
+        matrix changing under them kept the test face moving after the muscles relaxed."""
+        h = self.springs.last_hdiag
+        if self.max_iterations == 1 or not h.any():
+            return self.h0.solve(q)
+        sc = (1.0 / np.sqrt(1.0 + h / self.a_diag))[:, None]
+        return sc * self.h0.solve(sc * q)
 
     def static_correction_mm(self) -> float:
         """Largest node move the remaining static force imbalance asks for, ‖A⁻¹ r‖∞ (mm), with A the
         prefactored rest stiffness (+ inertia, 0.03 % of it at 1/60 s): the distance still to go."""
         return float(np.linalg.norm(self._apply_h0(self.static_residual), axis=1).max())
 
-    def _elastic(self, z: F64, tether: tuple[F64, F64], exempt: NDArray[np.bool_] | None) -> tuple[float, F64]:
+    def _elastic(self, z: F64, tether: tuple[F64, F64], exempt: NDArray[np.bool_], floor: F64) -> tuple[float, F64]:
         sp_ = self.springs
-        if exempt is None and self._cache is not None and self._cache[0] is z:
-            self._last = self._cache
-            _, e, g, sp_.last_ratio = self._cache
-            e_t, g_t = sp_.tether(z, tether)
-            return e + e_t, g + g_t
-        e, g = sp_.elastic(z, exempt)
-        if not np.isfinite(e):
-            return e, g
+        c = self._cache
+        if c is not None and c[0] is z and np.array_equal(c[3], exempt):
+            self._last = c
+            e, g = c[1], c[2]
+        else:
+            e, g = sp_.elastic(z, exempt, floor)
+            if not np.isfinite(e):
+                return e, g
+            self._last = (z, e, g, exempt)
         e_t, g_t = sp_.tether(z, tether)
-        self._last = (z, e, g, sp_.last_ratio)
         return e + e_t, g + g_t
 
     def _energy(self, z: F64, y: F64, tether: tuple[F64, F64], f_mus: F64,
-                exempt: NDArray[np.bool_] | None = None) -> tuple[float, F64, F64]:
-        """Incremental potential (µJ), its gradient and the static part of the gradient (mN)."""
-        e, g = self._elastic(z, tether, exempt)
+                exempt: NDArray[np.bool_], floor: F64) -> tuple[float, F64, F64]:
+        """Incremental potential (µJ), its gradient and the static part of the gradient (mN); inf
+        where a guarded corner not in ``exempt`` is inverted or below its ``floor`` (V/V0)."""
+        e, g = self._elastic(z, tether, exempt, floor)
         if not np.isfinite(e):
             return e, g, g
         ec, gc = self._contact(z)
@@ -388,7 +469,7 @@ class ImplicitEuler(_Solver):
         return d, slope
 
     def _line_search(self, z: F64, d: F64, e: float, slope: float, y: F64, tether: tuple[F64, F64],
-                     f_mus: F64, exempt: NDArray[np.bool_]) -> tuple[F64, float, F64, F64] | None:
+                     f_mus: F64, exempt: NDArray[np.bool_], floor: F64) -> tuple[F64, float, F64, F64] | None:
         """Backtracking (Armijo) along d from z: the first trial that inverts no tissue element and
         lowers the incremental potential enough, as (z, E, ∇E, static gradient); None if none does."""
         if slope >= 0:
@@ -396,10 +477,7 @@ class ImplicitEuler(_Solver):
         t = 1.0
         for _ in range(16):
             z_new = z + t * d
-            if self.springs.inverts(z_new, exempt):       # cheap volume test before the energy
-                t *= 0.5
-                continue
-            e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, exempt)
+            e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, exempt, floor)
             if np.isfinite(e_new) and e_new <= e + 1e-4 * t * slope:
                 return z_new, e_new, g_new, gs_new
             t *= 0.5
@@ -415,10 +493,14 @@ class ImplicitEuler(_Solver):
         else:
             z = self.x.copy()
             z[~self.free] = kin[~self.free]
-        e, g, gs = self._energy(z, y, tether, f_mus)
-        # elements already inverted when the step starts (only a prescribed jaw move can do that) may
-        # recover; no iteration may invert another one
-        exempt = (self.springs.last_ratio <= NEAR_FLAT) & self.springs.tissue
+        # Corners already inverted when the step starts may recover (only the skull pull-back moves
+        # nodes outside the line search); no iteration may invert another one, nor shrink one below
+        # CORNER_STEP_FLOOR of its volume: no corner jumps next to the barrier's wall, where its
+        # gradient would stall the line search.
+        ratio = self.springs.corner_ratios(z)
+        exempt = ratio <= 0.0
+        floor = CORNER_STEP_FLOOR * ratio
+        e, g, gs = self._energy(z, y, tether, f_mus, exempt, floor)
         if self.max_iterations > 1:
             # several iterations: the inertial prediction y is the better start when it is admissible,
             # and each step builds its own curvature pairs (kept pairs made the 8-iteration runs
@@ -426,10 +508,10 @@ class ImplicitEuler(_Solver):
             self._pairs = ([], [])
             z_pred = y.copy()
             z_pred[~self.free] = kin[~self.free]
-            if not self.springs.inverts(z_pred, exempt):
-                e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt)
-                if np.isfinite(e_p):
-                    z, e, g, gs = z_pred, e_p, g_p, gs_p
+            e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt, floor)
+            if np.isfinite(e_p):
+                z, e, g, gs = z_pred, e_p, g_p, gs_p
+                floor = CORNER_STEP_FLOOR * self.springs.last_ratio
         g[~self.free] = 0.0
         S, Y = self._pairs
         it = 0
@@ -441,12 +523,12 @@ class ImplicitEuler(_Solver):
             if it > 1 and float((d * d).sum(1).max()) < self.step_tolerance**2:
                 it -= 1                                        # what is left to move is negligible
                 break
-            found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt)
+            found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt, floor)
             if found is None and S:                            # stale curvature pairs: plain A⁻¹ step
                 S.clear()
                 Y.clear()
                 d, slope = self._direction(g)
-                found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt)
+                found = self._line_search(z, d, e, slope, y, tether, f_mus, exempt, floor)
             if found is None:
                 it -= 1
                 break                                           # no decrease possible: converged
@@ -460,6 +542,7 @@ class ImplicitEuler(_Solver):
                     S.pop(0)
                     Y.pop(0)
             z, e, g, gs = z_new, e_new, g_new, gs_new
+            floor = CORNER_STEP_FLOOR * self.springs.last_ratio   # the accepted trial was evaluated last
         cache = self._last
         info = self._finish(z, it, tether, gs, float(np.linalg.norm(g, axis=1).max()))
         # the last evaluation describes the new state unless the bone moved a node

@@ -73,18 +73,11 @@ class Face:
     skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
 
     def inverted(self, x: F64) -> int:
-        """Inverted tissue elements at ``x``: prismatic elements (one per triangle and slab) whose
-        volume (mean of both tetrahedral splits) is not positive, among those positive at rest, not
-        slivers (rest volume under 5 % of the median) and not touching a prescribed border node.
-        Elements cut by the lip line are not tissue and are not counted."""
-        from pipeline.anim.skin import tet_volumes
+        """Inverted tissue elements at ``x``: the solver's definition and guarded set
+        (:func:`pipeline.anim.dynamics.inverted_elements`, ``guarded_elements``)."""
+        from pipeline.anim.dynamics import guarded_elements, inverted_elements
 
-        m = len(self.skin.surface_faces)
-        v0 = tet_volumes(self.skin.rest, self.skin.tets).reshape(2, 6, m).sum(1)
-        v = tet_volumes(x, self.skin.tets).reshape(2, 6, m).sum(1)
-        cut = (self.tet_scale != 1.0).reshape(2, 6, m).any(1)
-        ok = (v0 > 0.05 * np.median(np.abs(v0))) & ~cut & ~self.prescribed_elements()
-        return int((v[ok] <= 0).sum())
+        return int((inverted_elements(self, x) & guarded_elements(self)[1]).sum())
 
     def prescribed_elements(self) -> BOOL:
         """(2, M) prismatic elements touching a kinematic node (the border the bone moves); their shape
@@ -94,14 +87,10 @@ class Face:
         return out
 
     def inverted_prescribed(self, x: F64) -> int:
-        """Inverted elements among :meth:`prescribed_elements` (reported, not controlled)."""
-        from pipeline.anim.skin import tet_volumes
+        """Inverted elements (same definition) among :meth:`prescribed_elements` (reported, not controlled)."""
+        from pipeline.anim.dynamics import inverted_elements
 
-        m = len(self.skin.surface_faces)
-        v0 = tet_volumes(self.skin.rest, self.skin.tets).reshape(2, 6, m).sum(1)
-        v = tet_volumes(x, self.skin.tets).reshape(2, 6, m).sum(1)
-        sel = self.prescribed_elements() & (v0 > 0.05 * np.median(np.abs(v0)))
-        return int((v[sel] <= 0).sum())
+        return int((inverted_elements(self, x) & self.prescribed_elements()).sum())
 
     @property
     def n(self) -> int:

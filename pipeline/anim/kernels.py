@@ -22,15 +22,64 @@ BOOL = NDArray[np.bool_]
 
 @njit(cache=True, nogil=True)
 def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
-                        tets: I64, V0: F64, kv: F64, check: BOOL, do_check: bool,
-                        g: F64, tension: F64, ratio: F64) -> tuple[float, bool]:
-    """Spring (Eq. 5–7, strain form) plus volume energy (µJ) of node positions ``x`` (n, 3).
+                        tets: I64, V0: F64, kv: F64, corners: I64, C0: F64, kb: F64, rb: float,
+                        active: BOOL, floor: F64, do_check: bool, g: F64, tension: F64, ratio: F64,
+                        hdiag: F64) -> float:
+    """Spring (Eq. 5–7, strain form), volume and inversion-barrier energy (µJ) of node positions
+    ``x`` (n, 3). Writes the gradient into ``g`` (n, 3) mN and the spring tensions into ``tension``
+    (S,) mN, r = V/C0 of the active corners into ``ratio`` (K,) and the barrier's Gauss-Newton
+    stiffness per node, Σ kb φ''(r) |∂r/∂x_i|² (mN/mm), into ``hdiag`` (n,).
 
-    Writes the gradient into ``g`` (n, 3) mN, the spring tensions into ``tension`` (S,) mN and V/V0
-    into ``ratio`` (T,). With ``do_check``, returns ``(inf, True)`` as soon as a tetrahedron flagged
-    in ``check`` has V/V0 ≤ 0 (``g`` is then incomplete)."""
+    The barrier acts on the ``active`` corner tetrahedra (rest volumes C0): it is
+    kb (r − rb)² ln(rb/r) for 0 < r < rb and 0 above (C² at rb, infinite at r = 0). The corners come
+    first: with ``do_check`` an active corner with r ≤ max(floor, 0) returns inf at once (``g``
+    incomplete), so a rejected line-search trial costs about a tenth of an evaluation."""
     g[:] = 0.0
+    hdiag[:] = 0.0
     w = 0.0
+    for k in range(corners.shape[0]):
+        if not active[k]:
+            continue
+        a = corners[k, 0]
+        b = corners[k, 1]
+        c = corners[k, 2]
+        q = corners[k, 3]
+        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
+        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
+        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
+        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
+        c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        six_c0 = 6.0 * C0[k]
+        r = (c12x * wx + c12y * wy + c12z * wz) / six_c0
+        ratio[k] = r
+        if do_check and (r <= 0.0 or r <= floor[k]):
+            return np.inf
+        if r >= rb or r <= 0.0:
+            continue
+        dr = r - rb
+        lg = np.log(r / rb)
+        w -= kb[k] * dr * dr * lg
+        s_ = -kb[k] * (2.0 * dr * lg + dr * dr / r) / six_c0      # dE/d(6V)
+        h_ = kb[k] * (-2.0 * lg - 4.0 * dr / r + dr * dr / (r * r)) / (six_c0 * six_c0)   # d²E/d(6V)²
+        c23x, c23y, c23z = vy * wz - vz * wy, vz * wx - vx * wz, vx * wy - vy * wx
+        c31x, c31y, c31z = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
+        ax_, ay_, az_ = c23x + c31x + c12x, c23y + c31y + c12y, c23z + c31z + c12z
+        hdiag[b] += h_ * (c23x * c23x + c23y * c23y + c23z * c23z)
+        hdiag[c] += h_ * (c31x * c31x + c31y * c31y + c31z * c31z)
+        hdiag[q] += h_ * (c12x * c12x + c12y * c12y + c12z * c12z)
+        hdiag[a] += h_ * (ax_ * ax_ + ay_ * ay_ + az_ * az_)
+        g[b, 0] += s_ * c23x
+        g[b, 1] += s_ * c23y
+        g[b, 2] += s_ * c23z
+        g[c, 0] += s_ * c31x
+        g[c, 1] += s_ * c31y
+        g[c, 2] += s_ * c31z
+        g[q, 0] += s_ * c12x
+        g[q, 1] += s_ * c12y
+        g[q, 2] += s_ * c12z
+        g[a, 0] -= s_ * (c23x + c31x + c12x)
+        g[a, 1] -= s_ * (c23y + c31y + c12y)
+        g[a, 2] -= s_ * (c23z + c31z + c12z)
     for s in range(e0.shape[0]):
         i = e0[s]
         j = e1[s]
@@ -67,9 +116,6 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
         six_v0 = 6.0 * V0[k]
         r = (c12x * wx + c12y * wy + c12z * wz) / six_v0
-        ratio[k] = r
-        if do_check and r <= 0.0 and check[k]:
-            return np.inf, True
         lr = r - 1.0                    # ½ κ|V0| (V/V0 − 1)²
         w += 0.5 * kv[k] * lr * lr
         s_ = kv[k] * lr / six_v0
@@ -85,7 +131,7 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         g[a, 0] -= s_ * (c23x + c31x + c12x)
         g[a, 1] -= s_ * (c23y + c31y + c12y)
         g[a, 2] -= s_ * (c23z + c31z + c12z)
-    return w, False
+    return w
 
 
 @njit(cache=True, nogil=True)
@@ -201,12 +247,9 @@ def contact(p: F64, k: float, band: float, R: F64, s: F64, t: F64, Rj: F64, cpt:
 
 
 @njit(cache=True, nogil=True)
-def any_inverted(x: F64, tets: I64, V0: F64, check: BOOL) -> bool:
-    """Whether any tetrahedron flagged in ``check`` has V/V0 ≤ 0 at ``x`` (the line search's cheap
-    feasibility test before a full energy evaluation)."""
+def volume_ratios(x: F64, tets: I64, V0: F64, out: F64) -> None:
+    """V/V0 of every tetrahedron at ``x`` into ``out`` (T,)."""
     for k in range(tets.shape[0]):
-        if not check[k]:
-            continue
         a = tets[k, 0]
         b = tets[k, 1]
         c = tets[k, 2]
@@ -215,8 +258,4 @@ def any_inverted(x: F64, tets: I64, V0: F64, check: BOOL) -> bool:
         ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
         vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
         wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
-        six_v = (uy * vz - uz * vy) * wx + (uz * vx - ux * vz) * wy + (ux * vy - uy * vx) * wz
-        if six_v / V0[k] <= 0.0:
-            return True
-    return False
-
+        out[k] = ((uy * vz - uz * vy) * wx + (uz * vx - ux * vz) * wy + (ux * vy - uy * vx) * wz) / (6.0 * V0[k])

@@ -60,9 +60,10 @@ class FixedMatrixIteration(ImplicitEuler):
 
     def _line_search(self, z: np.ndarray, d: np.ndarray, e: float, slope: float, y: np.ndarray,
                      tether: tuple[np.ndarray, np.ndarray], f_mus: np.ndarray,
-                     exempt: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
+                     exempt: np.ndarray, floor: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
         z_new = z + d
-        e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus)   # no inversion test either
+        # no inversion test and no barrier either (every corner exempt)
+        e_new, g_new, gs_new = self._energy(z_new, y, tether, f_mus, np.ones_like(exempt), floor)
         return z_new, e_new, g_new, gs_new
 
 
