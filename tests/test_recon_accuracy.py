@@ -94,9 +94,10 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # target 0.99: not reached (stage 2 with the cross-view free-space test: 0.977-0.988 on
-    # subjects 1-3), docs/reconstruction.md
-    assert s["removed_fraction"] >= 0.975
+    # target 0.99: reached on this subject (0.990) and subject 3, not on subject 2 (0.985) with the
+    # edge tests (crease line, free space on edges); asserted with a margin of two spikes,
+    # docs/reconstruction.md
+    assert s["removed_fraction"] >= 0.985
     assert s["good_removed_fraction"] < 0.01
     # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
     bins = s["by_injected_offset_mm"]

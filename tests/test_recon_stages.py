@@ -31,7 +31,7 @@ from pipeline.recon.register import (
     sample_quadrics,
 )
 from pipeline.recon.run import ConfigError, config_from_dict
-from pipeline.recon.spikes import SpikeConfig, remove_spikes
+from pipeline.recon.spikes import SpikeConfig, edge_samples, remove_spikes
 
 K = Intrinsics.for_field_of_view(17.0)
 
@@ -110,6 +110,31 @@ def test_spike_runs_and_hole_borders() -> None:
     assert (r.removed | r.excluded)[run].all()
     good = np.isfinite(zn) & ~run
     assert (r.removed & good).sum() / good.sum() < 0.005
+
+
+def test_spikes_in_a_one_pixel_groove_next_to_an_edge() -> None:
+    """A spike inside a one-pixel groove (as the lip slit) looks like the surface around it to a 5×5
+    fit; along the groove it does not. Next to an edge (here a hole, found from the range image)
+    the crease test finds it, and flags no good sample the 5×5 test did not."""
+    z = sphere_depth()
+    rng = np.random.default_rng(7)
+    zn = z + rng.normal(0, 0.05, z.shape)
+    zn[60:100, 100] += 2.0  # a groove one column wide, 2 mm deep
+    zn[60:100, 110] -= 1.5  # a ridge one column wide, 1.5 mm high (good samples)
+    zn[75:90, 101:110] = np.nan  # a hole between them
+    edge = edge_samples(zn, SpikeConfig().edge_jump_mm)
+    assert edge[80, 100] and edge[80, 110] and not edge[65, 100] and not edge[80, 97]
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[[78, 84, 88], 100] = True  # beside the hole, in the groove
+    zn[spikes] -= 1.2
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    plain = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(crease_mm=np.inf))
+    assert not (plain.removed | plain.excluded)[spikes].all()  # the 5×5 fit alone misses them
+    r = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig())
+    assert (r.removed | r.excluded)[spikes].all()
+    # the crease test adds no good sample (the ridge itself looks like a run of spikes to the 5×5
+    # fit as well, with or without it)
+    assert not (r.removed & ~plain.removed & ~spikes).any()
 
 
 def test_powell_matches_closed_form() -> None:
@@ -348,7 +373,11 @@ def test_free_space_test_flags_spikes_in_front_of_the_other_view() -> None:
         T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
             rot_y(ang), np.zeros(3))
         poses[name] = np.linalg.inv(T_s_m)
-    flags = free_space_violations(meshes, poses, K, FreeSpaceConfig())
+    # the default tests only samples next to an edge (elsewhere it found almost only good ones)
+    edge = edge_samples(meshes["front"].points[..., 2], SpikeConfig().edge_jump_mm)
+    assert not free_space_violations(meshes, poses, K, FreeSpaceConfig())["front"][~edge].any()
+    cfg = FreeSpaceConfig(edges_only=False)
+    flags = free_space_violations(meshes, poses, K, cfg)
     # where the right view sees the true point of a front sample (well inside its image of the sphere)
     pts = np.stack([(np.mgrid[0:200, 0:200][1] - K.cx) / K.fx * z, (np.mgrid[0:200, 0:200][0] - K.cy) / K.fy * z,
                     z], -1)
@@ -368,7 +397,7 @@ def test_free_space_test_flags_spikes_in_front_of_the_other_view() -> None:
     # its samples are all on the sphere; only next to a pair of adjacent dents (no scanner makes
     # those) is the front view's fitted surface pulled back far enough to flag one
     assert flags["right45"].sum() / np.isfinite(z).sum() < 0.002
-    fixed = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), FreeSpaceConfig())
+    fixed = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), cfg)
     back = fixed.meshes["front"].points[f & np.isfinite(fixed.meshes["front"].points[..., 2])]
     assert fixed.refilled["front"] > 0.8 * f.sum()
     assert np.abs(np.linalg.norm(back - [0.0, 0.0, 1000.0], axis=1) - 90.0).max() < 0.5

@@ -8,7 +8,8 @@ max(``min_mm``, ``k_sigma`` · σ) measured across the surface (σ: both samples
 noise projected on the normal, as in the ICP weights). The test is one-sided: a sample behind B's
 surface is occluded in B or B's own spike is in front of it, and is never flagged. Only where B
 measured the surface well (its local quadratics at all four corners, seen at most
-``max_incidence_deg`` obliquely) is it applied.
+``max_incidence_deg`` obliquely) is it applied, and only to A's samples next to an edge (a missing
+sample or a depth step, `spikes.edge_samples`), where the spikes are.
 
 Flagged samples are moved along their own ray onto the robust quadratic of their neighbours (the
 spike stage's fit, without the flagged samples) and deleted where that fit has too little support.
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 from pipeline.geometry import Intrinsics, apply, invert, project_points
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, mesh_from_points
 from pipeline.recon.register import IcpView, RegistrationConfig, prepare_icp_view, sample_grid, sample_quadrics
-from pipeline.recon.spikes import SpikeConfig, local_fit
+from pipeline.recon.spikes import SpikeConfig, edge_samples, local_fit
 
 F64 = NDArray[np.float64]
 BoolGrid = NDArray[np.bool_]
@@ -35,13 +36,16 @@ class FreeSpaceConfig:
     """enabled: run the test; k_sigma, min_mm: a sample is a spike when it is in front of another
     view's surface by more than max(min_mm, k_sigma · σ) (mm, across the surface);
     max_incidence_deg: the other view's surface must be seen at most this obliquely there;
-    target_variance: variance of the other view's fitted surface relative to one sample's."""
+    target_variance: variance of the other view's fitted surface relative to one sample's;
+    edges_only: test only samples next to a missing sample or a depth step (`spikes.edge_samples`):
+    elsewhere the test found 2 spikes for 73 good samples over seven simulated subjects."""
 
     enabled: bool = True
-    k_sigma: float = 3.0
+    k_sigma: float = 2.5
     min_mm: float = 0.3
     max_incidence_deg: float = 70.0
     target_variance: float = 0.2
+    edges_only: bool = True
 
 
 @dataclass
@@ -63,6 +67,8 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
         cand = va.usable
+        if config.edges_only:
+            cand = cand & edge_samples(va.points[..., 2], SpikeConfig().edge_jump_mm)
         pa = va.points[cand]
         sa = va.sigma_mm[cand]
         pm = apply(T_model_from_scanner[a], pa)

@@ -17,6 +17,12 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   grows with distance, defocus and a weak laser return). A sample behind its surface is never a
   spike, which halves the false alarms of a two-sided test at the same threshold.
 
+- on samples next to an edge (a missing sample or a depth step within one pixel, derived from the
+  range image; the spikes sit at depth and reflectance edges), a second prediction along the
+  straightest of the four grid lines through the sample (a 1-D leave-one-out quadratic) catches
+  the spikes inside one-pixel grooves and on one-pixel ridges (lip slit, nostril rims, silhouette
+  columns), which a 5×5 surface smooths over.
+
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
 """
@@ -45,7 +51,14 @@ class SpikeConfig:
     k_sigma, min_mm: a sample is a spike when it is in front of its fit by more than
     max(min_mm, k_sigma · σ); passes: fits, each later one without the samples flagged so far;
     irls_iterations: reweighting steps per fit; ridge: penalty on the quadratic terms (in units of
-    one neighbour's weight at 1 px), so that a window whose curvature is undetermined fits a plane.
+    one neighbour's weight at 1 px), so that a window whose curvature is undetermined fits a plane;
+    edge_jump_mm, crease_mm, crease_k_sigma, crease_curvature_mm: the crease test
+    (`crease_prediction`) on samples within one pixel of a missing sample or of a 4-neighbour depth
+    step over ``edge_jump_mm``: a spike when in front of the straightest grid line's 1-D prediction
+    by more than max(``crease_mm``, ``crease_k_sigma`` · σ) (σ: the view's median fit RMS), that
+    line's curvature term being below ``crease_curvature_mm``; untrusted_factor: a sample whose fit
+    disagrees with its 3×3 median (an extrapolation past a silhouette) is a spike only when in front
+    of the fit by more than this many thresholds, or also in front of the median.
     """
 
     radius_px: int = 2
@@ -56,6 +69,11 @@ class SpikeConfig:
     passes: int = 2
     irls_iterations: int = 3
     ridge: float = 0.1
+    edge_jump_mm: float = 3.0
+    crease_mm: float = 0.75
+    crease_k_sigma: float = 5.0
+    crease_curvature_mm: float = 0.5
+    untrusted_factor: float = 1.5
 
 
 @dataclass
@@ -163,6 +181,42 @@ def _window_mean(a: F64, size: int) -> F64:
     return np.where(has, num / np.where(has, den, 1.0), np.nan)
 
 
+def edge_samples(z: F64, jump_mm: float) -> BoolGrid:
+    """(H, W) finite samples within one pixel (8-neighbourhood) of a sample that has a missing
+    4-neighbour or a 4-neighbour more than ``jump_mm`` away in depth: silhouettes, hole borders and
+    steps, derived from the range image alone."""
+    valid = np.isfinite(z)
+    step = np.zeros_like(valid)
+    for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        zs = _shift(z, dv, du)
+        with np.errstate(invalid="ignore"):
+            step |= ~np.isfinite(zs) | (np.abs(zs - z) > jump_mm)
+    return valid & ndimage.binary_dilation(step & valid, np.ones((3, 3), dtype=bool))
+
+
+def crease_prediction(z: F64) -> tuple[F64, F64]:
+    """Leave-one-out 1-D quadratic prediction of each sample along its straightest grid line.
+
+    Along each of the four grid lines through a sample (rows, columns, diagonals) the quadratic
+    through the neighbours at ±1 and ±2 predicts (−z₋₂ + 4z₋₁ + 4z₁ − z₂)/6; the line whose outer
+    curvature term |z₋₂ + z₂ − z₋₁ − z₁|·2/3 (mm, ≈ 2·z'' per px²) is least is kept. Along a
+    one-pixel groove or ridge that is the line along the crease, which a 5×5 surface cannot follow.
+    z: (H, W) depth (mm), NaN where missing or not to be used. Returns (prediction, curvature),
+    NaN / inf where no line has all four neighbours.
+    """
+    best_p = np.full(z.shape, np.nan)
+    best_k = np.full(z.shape, np.inf)
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a2, a1 = _shift(z, -2 * dv, -2 * du), _shift(z, -dv, -du)
+        b1, b2 = _shift(z, dv, du), _shift(z, 2 * dv, 2 * du)
+        k = np.abs(a2 + b2 - a1 - b1) * (2.0 / 3.0)
+        k = np.where(np.isfinite(k), k, np.inf)
+        better = k < best_k
+        best_k = np.where(better, k, best_k)
+        best_p = np.where(better, (-a2 + 4.0 * a1 + 4.0 * b1 - b2) / 6.0, best_p)
+    return best_p, best_k
+
+
 def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig) -> SpikeResult:
     """Stage 2. Returns the corrected mesh and which samples were removed as spikes.
 
@@ -192,12 +246,25 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
         thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, local))
         # one-sided, along the ray: a spike is always in front of the surface (smaller depth)
         flagged = fit_ok & in_mesh & (fit.pred - z > thr)
+    # creases and silhouettes, where the spikes are: the 5×5 surface cannot follow a one-pixel groove
+    # or ridge, the straightest grid line through the sample can (only next to an edge: elsewhere it
+    # adds false alarms on fine relief and finds almost no spike)
+    line, curv = crease_prediction(np.where(valid & ~flagged, z, np.nan))
+    crease = (in_mesh & ~flagged & edge_samples(z, config.edge_jump_mm) & (curv < config.crease_curvature_mm)
+              & (line - z > max(config.crease_mm, config.crease_k_sigma * sigma)))
+    fit.pred = np.where(crease, line, fit.pred)
+    flagged |= crease
     # too few neighbours for a surface fit (hole borders, silhouettes): judged in front of the 3×3
     # median, and deleted rather than refilled
     med = _median3(np.where(valid & ~flagged, z, np.nan))
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
+    # an untrusted fit's verdict needs a margin, or the 3×3 median's agreement (a fit extrapolated
+    # past a silhouette is off by about its threshold)
+    weak = flagged & ~refill & ~crease & (fit.pred - z <= config.untrusted_factor * thr) & ~(med - z > 0.0)
+    flagged &= ~weak
+    refill &= ~weak
     lonely |= flagged & ~refill
     flagged |= lonely
     new = pts.copy()
