@@ -90,7 +90,8 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
     caught: list[np.ndarray] = []
     for vid, vt in truth.views.items():
         name = vid.rsplit("-", 1)[0]
-        assert vt.spike_mask is not None, "the spike figures need the simulator's full (.npz) truth"
+        assert vt.spike_mask is not None and vt.true_depth_mm is not None, \
+            "the spike figures need the simulator's full (.npz) truth"
         removed = result.spike_masks[name]
         gone = removed | result.spike_excluded[name]
         rng = s.load_range_mm(s.view(vid))
@@ -202,6 +203,9 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
     finally:
         ren.release()
     out["triangles_untextured"] = result.report["figures"]["texture"]["triangles_untextured"]
+    m = result.model
+    face_tri = face_region(truth, head_frame(result, truth, m.vertices[m.faces].mean(axis=1)))
+    out["face_triangles_untextured"] = int((result.texture.untextured & face_tri).sum())
     return out
 
 
@@ -633,6 +637,7 @@ def main() -> None:
         "texture_psnr_lit_db_min": float(min(v["psnr_lit_db"] for s in subs
                                              for v in s["texture"].values() if isinstance(v, dict))),
         "untextured_triangles_max": worst(["texture", "triangles_untextured"]),
+        "face_untextured_triangles_max": worst(["texture", "face_triangles_untextured"]),
         "landmarks_missing_max": float(max(s[k]["clicked"] - s[k]["in_landmarks_json"] for s in subs
                                            for k in ("landmarks_1px_clicks", "landmarks_exact_clicks"))),
         "landmark_error_1px_median_mm_max": worst(["landmarks_1px_clicks", "median_mm"]),
