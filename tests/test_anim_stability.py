@@ -15,6 +15,7 @@ from pipeline.anim.dynamics import (
     ImplicitEuler,
     Prefactored,
     Springs,
+    StepInfo,
     SymplecticEuler,
     corner_tets,
     guarded_elements,
@@ -279,3 +280,21 @@ def test_equilibrium_is_reached_and_is_a_force_test(face: Face) -> None:
     # "at rest" by a lax speed test after two frames, but the force test still says no
     early = run_to_equilibrium(face, act, jaw, max_steps=2, speed_mm_s=1e9, hold=1)
     assert early.at_rest and not early.at_equilibrium and early.correction_mm > EQUILIBRIUM_MM
+
+
+class _Diverging(ImplicitEuler):
+    """A solver whose every step doubles the free nodes' distance from rest plus 50 mm: a blow-up."""
+
+    def step(self) -> StepInfo:
+        info = super().step()
+        rest = self.face.skin.rest
+        self.x = np.where(self.free[:, None], rest + 2.0 * (self.x - rest) + 50.0, self.x)
+        self.v = np.zeros_like(self.x)     # slow by the speed test: only the blow-up check can stop it
+        return info
+
+
+def test_a_blow_up_is_never_reported_as_equilibrium(face: Face) -> None:
+    act, jaw = controls_from_aus({12: 1.0})
+    res = run_to_equilibrium(face, act, jaw, max_steps=40, solver=_Diverging(face, FRAME_S))
+    assert not res.at_equilibrium
+    assert res.steps < 40 and res.max_displacement_mm > 1000.0

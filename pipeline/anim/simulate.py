@@ -4,8 +4,9 @@ Equilibrium is declared only when, for ``hold`` steps in a row, BOTH the fastest
 ``speed_mm_s`` AND the remaining static force imbalance r = F_ela − F_mus (+ contact) is small: the move
 it still asks for, ‖A⁻¹ r‖∞ with A the prefactored rest stiffness, is below ``EQUILIBRIUM_MM``. Speed
 alone is not enough (a quasi-Newton solver can creep slowly with hundreds of mN left). A run stops at
-equilibrium (``steps`` is then the number of steps it took) or after ``max_steps``; both figures are
-reported either way.
+equilibrium (``steps`` is then the number of steps it took), at a blow-up (a non-finite position or a
+node farther than ``BLOWUP_MM`` from rest: never an equilibrium), or after ``max_steps``; the figures
+are reported either way.
 """
 
 from __future__ import annotations
@@ -37,10 +38,18 @@ class RunResult:
 
 
 EQUILIBRIUM_MM = 0.1      # largest node move the remaining force may ask for at equilibrium
+BLOWUP_MM = 1000.0        # a node this far from rest (five head sizes) means the solver diverged
 
 
 STATIC_ITERATIONS = 8     # quasi-Newton iterations per frame when only the equilibrium matters
 STATIC_STEP_MM = 0.01     # ... fewer once the next iteration would move no node farther than this
+
+
+def _blown_up(x: F64, face: Face) -> bool:
+    """A non-finite position, or a node farther than BLOWUP_MM from rest."""
+    with np.errstate(all="ignore"):
+        d = np.abs(x - face.skin.rest)
+    return not bool(np.all(d < BLOWUP_MM))
 
 
 def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: int = 240,
@@ -70,10 +79,11 @@ def run_to_equilibrium(face: Face, activations: F64, jaw: float, *, max_steps: i
             corr = sim.static_correction_mm()
         calm = calm + 1 if slow and corr < EQUILIBRIUM_MM else 0
         still = still + 1 if slow else 0
-        if calm >= hold:
+        if calm >= hold or _blown_up(sim.x, face):
             break
     corr = sim.static_correction_mm()
     disp = float(np.linalg.norm(sim.x - face.skin.rest, axis=1).max())
+    calm = 0 if _blown_up(sim.x, face) else calm
     return RunResult(sim.x.copy(), steps, calm >= hold, info, face.inverted(sim.x),
                      face.inverted_prescribed(sim.x), disp, traj, corr, still >= hold)
 
