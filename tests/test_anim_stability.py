@@ -78,6 +78,7 @@ def _check(face: Face, sim: ImplicitEuler) -> None:
 def test_random_activations_stay_sane_and_come_to_rest(face: Face) -> None:
     rng = np.random.default_rng(11)
     cases = [(rng.uniform(0, 1, 23), float(rng.uniform())) for _ in range(2)] + [(np.ones(23), 1.0)]
+    cases.append(controls_from_aus({26: 1.0, 27: 1.0}))   # the widest jaw drop alone
     for act, jaw in cases:
         sim = ImplicitEuler(face, FRAME_S)
         sim.set_controls(act, jaw)
@@ -85,7 +86,8 @@ def test_random_activations_stay_sane_and_come_to_rest(face: Face) -> None:
         for _ in range(40):
             peak = max(peak, sim.step().kinetic_energy_uJ)
             _check(face, sim)
-            assert face.inverted(sim.x) == 0
+            # the border elements the jaw carries are guarded and counted too
+            assert face.inverted(sim.x) == 0 and face.inverted_prescribed(sim.x) == 0
         sim.set_controls(np.zeros(23), 0.0)
         kes = []
         for _ in range(90):
@@ -131,7 +133,9 @@ def test_skewed_prisms_never_invert(skewed_face: Face) -> None:
             _check(face, sim)
             assert face.inverted(sim.x) == 0
         mean = tet_volumes(sim.x, face.skin.tets).reshape(2, 6, m).sum(1)
-        assert not ((mean <= 0) & (v0 > 0) & guard).any()
+        # the mean-volume count on the free tissue (a border element the jaw squeezes flat can have
+        # positive corners and a negative split-volume sum; the corner test is the definition)
+        assert not ((mean <= 0) & (v0 > 0) & guard & ~face.prescribed_elements()).any()
 
 
 def test_the_count_and_the_solver_share_one_definition(face: Face) -> None:

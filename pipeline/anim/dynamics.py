@@ -59,6 +59,11 @@ DEGENERATE_FRACTION = 0.05   # volume-term tetrahedra below this fraction of the
 CORNER_QUALITY = 0.02        # guarded elements: every corner's scaled Jacobian 6V/(|u||v||w|) at rest above this
 BARRIER_RATIO = 0.1          # the inversion barrier acts on corners compressed below this fraction of rest
 CORNER_STEP_FLOOR = 0.5      # one iteration may shrink a guarded corner's volume to no less than this fraction
+CARRY_ROUNDS = 64            # projection passes that make room for a prescribed move that would invert
+PULL_ROUNDS = 4              # make-room / pull-back alternations after a step
+JAW_BACK_OFFS = 3            # halvings of a frame's jaw move when no room can be made for it
+CARRY_STEP_MM = 0.3          # longest node move of one projection pass
+CARRY_RATIO = 0.3            # ... back to this fraction of rest volume (above the barrier's BARRIER_RATIO)
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
 
 
@@ -80,9 +85,9 @@ def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Which prismatic elements (2, M) are valid at rest, and which of those the solver guards.
 
     Valid: every corner tetrahedron's scaled Jacobian 6V/(|u||v||w|) (1 for orthogonal edges, shape
-    only, no volume scale) is above CORNER_QUALITY. Guarded: valid tissue, not cut by the lip line and
-    touching no prescribed node. The few invalid ones are corners the fold repair tilted nearly flat
-    (a barrier there would be as stiff as 1/V0)."""
+    only, no volume scale) is above CORNER_QUALITY. Guarded: valid tissue not cut by the lip line,
+    the border elements touching a prescribed node included. The few invalid ones are corners the
+    fold repair tilted nearly flat (a barrier there would be as stiff as 1/V0)."""
     s = face.skin
     m = len(s.surface_faces)
     c = corner_tets(s.surface_faces, s.nv).reshape(-1, 4)
@@ -91,7 +96,7 @@ def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     quality = 6.0 * tet_volumes(x, c) / np.maximum(edges, 1e-12)
     valid = (quality.reshape(2, 6, m) > CORNER_QUALITY).all(1)
     cut = (face.tet_scale != 1.0).reshape(2, 6, m).any(1)
-    return valid, valid & ~cut & ~face.prescribed_elements()
+    return valid, valid & ~cut
 
 
 def inverted_elements(face: Face, x: F64) -> NDArray[np.bool_]:
@@ -145,6 +150,10 @@ class Springs:
         corners = corner_tets(s.surface_faces, s.nv)
         guard = np.broadcast_to(guarded_elements(face)[1][:, None, :], corners.shape[:3])
         self.corners = np.ascontiguousarray(corners[guard], dtype=np.int64)
+        # per-iteration shrink floor: none on the border elements, which the prescribed move squeezes
+        # (the floor there held the tissue next to the border back, 0.3 mm less AU15 in 40 frames)
+        border = np.broadcast_to(face.prescribed_elements()[:, None, :], corners.shape[:3])[guard]
+        self.floor_scale = np.where(border, 0.0, CORNER_STEP_FLOOR)
         self.C0 = tet_volumes(s.rest, self.corners)
         # barrier weight κ C0 (κ of the corner's slab), the volume term's scale
         self.kb = face.volume_kpa[self.corners.max(1) // s.nv] * self.C0
@@ -263,6 +272,7 @@ class _Solver:
         self.act = np.zeros(N_MUSCLES)
         self.jaw_deg = 0.0
         self.jaw_now = 0.0
+        self.jaw_start = 0.0        # jaw opening at the start of the current step
         self.free = ~face.kinematic
         self.time = 0.0
         # nodes near the bone (normalised radius < CONTACT_RADIUS at the last step's end): the only
@@ -277,10 +287,15 @@ class _Solver:
         self.act = np.clip(a, 0.0, 1.0)
         self.jaw_deg = float(np.clip(np.nan_to_num(jaw), 0.0, 1.0)) * JAW_MAX_DEG
 
-    def _targets(self) -> tuple[F64, tuple[F64, F64]]:
-        # the jaw turns at a finite speed towards its commanded opening (a jaw drop takes ~0.1 s)
-        step = JAW_SPEED_DEG_S * self.dt
-        self.jaw_now += float(np.clip(self.jaw_deg - self.jaw_now, -step, step))
+    def _targets(self, back_off: bool = False) -> tuple[F64, tuple[F64, F64]]:
+        # the jaw turns at a finite speed towards its commanded opening (a jaw drop takes ~0.1 s);
+        # ``back_off`` halves this frame's jaw move (the rest follows in the next frames)
+        if back_off:
+            self.jaw_now = 0.5 * (self.jaw_start + self.jaw_now)
+        else:
+            self.jaw_start = self.jaw_now
+            step = JAW_SPEED_DEG_S * self.dt
+            self.jaw_now += float(np.clip(self.jaw_deg - self.jaw_now, -step, step))
         self.face.skull.jaw_deg = self.jaw_now
         kin = self.face.kinematic_targets(self.jaw_now)
         if self.jaw_now != 0.0:          # a partly carried border must not end up inside the jaw
@@ -331,6 +346,14 @@ class _Solver:
         x_new, moved = self._pull_back(x_new)
         x_new[~self.free] = kin                 # kinematic nodes follow the bone by definition
         moved &= self.free
+        for _ in range(PULL_ROUNDS if moved.any() else 0):   # a pulled-back node may invert a corner
+            ratio = self.springs.corner_ratios(x_new)
+            if not (ratio <= 0.0).any():
+                break
+            x_new = self._make_room(x_new, ratio, self.free)[0]
+            x_new, again = self._pull_back(x_new)
+            x_new[~self.free] = kin
+            moved |= again & self.free
         self._set_contact(x_new, moved)
         v = (x_new - self.x) / self.dt
         v[moved] = 0.0
@@ -351,6 +374,41 @@ class _Solver:
         speed = np.linalg.norm(v, axis=1)
         return StepInfo(float(0.5 * (self.m * speed**2).sum()), float(speed.max()),
                         float(r.max()) if len(r) else 0.0, iterations, step_residual)
+
+    def _make_room(self, z: F64, ratio: F64, movable: NDArray[np.bool_]) -> tuple[F64, F64]:
+        """Positions z (corner ratios ``ratio``) after a prescribed move (the jaw's, or the skull
+        pull-back) with no guarded corner inverted: the ``movable`` nodes of each inverted corner
+        move along the gradient of its volume until it is back at CARRY_RATIO of rest (projected
+        like a volume constraint, the moves averaged per node, repeated so the patch can settle).
+        The jaw weight's blend squeezes border elements whose nodes it carries by different amounts;
+        only their free nodes can make room. Returns z and its corner ratios; a corner still
+        inverted stays exempt in the next step and may recover."""
+        c = self.springs.corners
+        C0 = self.springs.C0
+        free = movable.astype(np.float64)
+        z = z.copy()
+        for _ in range(CARRY_ROUNDS):
+            bad = ratio <= 0.0
+            if not bad.any():
+                break
+            t = c[bad]
+            p = z[t]                                               # (B, 4, 3)
+            u, v, w = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+            g = np.stack([np.zeros_like(u), np.cross(v, w), np.cross(w, u), np.cross(u, v)], 1) / 6.0
+            g[:, 0] = -g[:, 1:].sum(1)
+            g *= free[t][:, :, None]                               # kinematic nodes stay where the bone puts them
+            need = CARRY_RATIO * C0[bad] - ratio[bad] * C0[bad]
+            lam = need / np.maximum((g * g).sum((1, 2)), 1e-18)
+            acc = np.zeros_like(z)
+            cnt = np.zeros(len(z))
+            np.add.at(acc, t.ravel(), (lam[:, None, None] * g).reshape(-1, 3))
+            np.add.at(cnt, t.ravel(), free[t].ravel())
+            sel = cnt > 0
+            dz = acc[sel] / cnt[sel, None]
+            # short moves: a long one along a near-flat corner's gradient inverts its neighbours
+            z[sel] += dz * np.minimum(1.0, CARRY_STEP_MM / np.maximum(np.linalg.norm(dz, axis=1), 1e-12))[:, None]
+            ratio = self.springs.corner_ratios(z)
+        return z, ratio
 
     def kinetic_energy(self) -> float:
         return float(0.5 * (self.m * (self.v**2).sum(1)).sum())
@@ -483,23 +541,35 @@ class ImplicitEuler(_Solver):
             t *= 0.5
         return None
 
-    def step(self) -> StepInfo:
-        h = self.dt
-        kin, tether = self._targets()
-        f_mus = self.face.muscles.forces(self.x, self.act, self.face.n)
-        y = self.x + h * self.v / (1.0 + h * self.c)[:, None]
+    def _start(self, kin: F64) -> tuple[F64, F64]:
+        """The step's start: the current positions with the kinematic nodes at ``kin`` and room made
+        for them (:meth:`_make_room`), and its guarded corners' V/V0."""
         if np.array_equal(self.x[~self.free], kin[~self.free]):
             z = self.x                                   # the cached evaluation applies
         else:
             z = self.x.copy()
             z[~self.free] = kin[~self.free]
-        # Corners already inverted when the step starts may recover (only the skull pull-back moves
-        # nodes outside the line search); no iteration may invert another one, nor shrink one below
-        # CORNER_STEP_FLOOR of its volume: no corner jumps next to the barrier's wall, where its
-        # gradient would stall the line search.
         ratio = self.springs.corner_ratios(z)
+        if (ratio <= 0.0).any():
+            z, ratio = self._make_room(z, ratio, self.free)
+        return z, ratio
+
+    def step(self) -> StepInfo:
+        h = self.dt
+        kin, tether = self._targets()
+        z, ratio = self._start(kin)
+        for _ in range(JAW_BACK_OFFS):     # the free nodes could not make room for the jaw's move
+            if not (ratio <= 0.0).any() or self.jaw_now == self.jaw_start:
+                break
+            kin, tether = self._targets(back_off=True)
+            z, ratio = self._start(kin)
+        f_mus = self.face.muscles.forces(self.x, self.act, self.face.n)
+        y = self.x + h * self.v / (1.0 + h * self.c)[:, None]
+        # Corners still inverted when the step starts may recover; no iteration may invert another
+        # one, nor shrink one below CORNER_STEP_FLOOR of its volume: no corner jumps next to the
+        # barrier's wall, where its gradient would stall the line search.
         exempt = ratio <= 0.0
-        floor = CORNER_STEP_FLOOR * ratio
+        floor = self.springs.floor_scale * ratio
         e, g, gs = self._energy(z, y, tether, f_mus, exempt, floor)
         if self.max_iterations > 1:
             # several iterations: the inertial prediction y is the better start when it is admissible,
@@ -511,7 +581,7 @@ class ImplicitEuler(_Solver):
             e_p, g_p, gs_p = self._energy(z_pred, y, tether, f_mus, exempt, floor)
             if np.isfinite(e_p):
                 z, e, g, gs = z_pred, e_p, g_p, gs_p
-                floor = CORNER_STEP_FLOOR * self.springs.last_ratio
+                floor = self.springs.floor_scale * self.springs.last_ratio
         g[~self.free] = 0.0
         S, Y = self._pairs
         it = 0
@@ -542,7 +612,7 @@ class ImplicitEuler(_Solver):
                     S.pop(0)
                     Y.pop(0)
             z, e, g, gs = z_new, e_new, g_new, gs_new
-            floor = CORNER_STEP_FLOOR * self.springs.last_ratio   # the accepted trial was evaluated last
+            floor = self.springs.floor_scale * self.springs.last_ratio   # the accepted trial was evaluated last
         cache = self._last
         info = self._finish(z, it, tether, gs, float(np.linalg.norm(g, axis=1).max()))
         # the last evaluation describes the new state unless the bone moved a node

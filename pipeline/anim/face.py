@@ -73,24 +73,25 @@ class Face:
     skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
 
     def inverted(self, x: F64) -> int:
-        """Inverted tissue elements at ``x``: the solver's definition and guarded set
-        (:func:`pipeline.anim.dynamics.inverted_elements`, ``guarded_elements``)."""
+        """Inverted tissue elements at ``x``, border elements included: the solver's definition and
+        guarded set (:func:`pipeline.anim.dynamics.inverted_elements`, ``guarded_elements``); the one
+        count of tests, benchmarks and ``station animate``."""
         from pipeline.anim.dynamics import guarded_elements, inverted_elements
 
         return int((inverted_elements(self, x) & guarded_elements(self)[1]).sum())
 
     def prescribed_elements(self) -> BOOL:
-        """(2, M) prismatic elements touching a kinematic node (the border the bone moves); their shape
-        is set by the boundary condition, so they are reported apart from the free tissue."""
+        """(2, M) prismatic elements touching a kinematic node (the border the bone moves); guarded
+        like the rest, and also reported on their own (:meth:`inverted_prescribed`)."""
         m = len(self.skin.surface_faces)
         out: BOOL = np.asarray(self.kinematic[self.skin.tets].any(1).reshape(2, 6, m).any(1), dtype=bool)
         return out
 
     def inverted_prescribed(self, x: F64) -> int:
-        """Inverted elements (same definition) among :meth:`prescribed_elements` (reported, not controlled)."""
-        from pipeline.anim.dynamics import inverted_elements
+        """The border part of :meth:`inverted`: inverted guarded elements among :meth:`prescribed_elements`."""
+        from pipeline.anim.dynamics import guarded_elements, inverted_elements
 
-        return int((inverted_elements(self, x) & self.prescribed_elements()).sum())
+        return int((inverted_elements(self, x) & guarded_elements(self)[1] & self.prescribed_elements()).sum())
 
     @property
     def n(self) -> int:

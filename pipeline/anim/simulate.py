@@ -29,8 +29,8 @@ class RunResult:
     steps: int
     at_equilibrium: bool
     info: StepInfo
-    inverted: int                # free tissue elements inverted (must be 0)
-    inverted_border: int         # elements touching the prescribed border, inverted (reported)
+    inverted: int                # guarded tissue elements inverted, border included (must be 0)
+    inverted_border: int         # the part of ``inverted`` touching the prescribed border
     max_displacement_mm: float
     trajectory: list[F64]        # epidermis positions (nv, 3) per recorded frame
     correction_mm: float = float("nan")   # ‖A⁻¹ r‖∞ at the end: distance still to go (mm)
