@@ -20,6 +20,39 @@ I32 = NDArray[np.int32]
 BOOL = NDArray[np.bool_]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tet(x: F64, a: int, b: int, c: int, q: int) -> tuple[float, float, float, float, float, float, float,
+                                                            float, float, float]:
+    """6V of the tetrahedron (a, b, c, q) and the gradients of 6V with respect to b, c and q:
+    c23 = v × w, c31 = w × u, c12 = u × v with u, v, w the edges from a (the one for a is minus their sum)."""
+    ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
+    ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
+    vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
+    wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
+    c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    c23x, c23y, c23z = vy * wz - vz * wy, vz * wx - vx * wz, vx * wy - vy * wx
+    c31x, c31y, c31z = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
+    return c12x * wx + c12y * wy + c12z * wz, c23x, c23y, c23z, c31x, c31y, c31z, c12x, c12y, c12z
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _scatter(g: F64, a: int, b: int, c: int, q: int, s_: float, c23x: float, c23y: float, c23z: float,
+             c31x: float, c31y: float, c31z: float, c12x: float, c12y: float, c12z: float) -> None:
+    """Add s_ · ∂(6V)/∂x of the tetrahedron (a, b, c, q) to the gradient ``g``."""
+    g[b, 0] += s_ * c23x
+    g[b, 1] += s_ * c23y
+    g[b, 2] += s_ * c23z
+    g[c, 0] += s_ * c31x
+    g[c, 1] += s_ * c31y
+    g[c, 2] += s_ * c31z
+    g[q, 0] += s_ * c12x
+    g[q, 1] += s_ * c12y
+    g[q, 2] += s_ * c12z
+    g[a, 0] -= s_ * (c23x + c31x + c12x)
+    g[a, 1] -= s_ * (c23y + c31y + c12y)
+    g[a, 2] -= s_ * (c23z + c31z + c12z)
+
+
 @njit(cache=True, nogil=True)
 def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
                         tets: I64, V0: F64, kv: F64, corners: I64, C0: F64, kb: F64, rb: float,
@@ -40,17 +73,10 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
     for k in range(corners.shape[0]):
         if not active[k]:
             continue
-        a = corners[k, 0]
-        b = corners[k, 1]
-        c = corners[k, 2]
-        q = corners[k, 3]
-        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
-        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
-        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
-        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
-        c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        a, b, c, q = corners[k, 0], corners[k, 1], corners[k, 2], corners[k, 3]
+        six_v, c23x, c23y, c23z, c31x, c31y, c31z, c12x, c12y, c12z = _tet(x, a, b, c, q)
         six_c0 = 6.0 * C0[k]
-        r = (c12x * wx + c12y * wy + c12z * wz) / six_c0
+        r = six_v / six_c0
         ratio[k] = r
         if do_check and (r <= 0.0 or r <= floor[k]):
             return np.inf
@@ -61,25 +87,12 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         w -= kb[k] * dr * dr * lg
         s_ = -kb[k] * (2.0 * dr * lg + dr * dr / r) / six_c0      # dE/d(6V)
         h_ = kb[k] * (-2.0 * lg - 4.0 * dr / r + dr * dr / (r * r)) / (six_c0 * six_c0)   # d²E/d(6V)²
-        c23x, c23y, c23z = vy * wz - vz * wy, vz * wx - vx * wz, vx * wy - vy * wx
-        c31x, c31y, c31z = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
         ax_, ay_, az_ = c23x + c31x + c12x, c23y + c31y + c12y, c23z + c31z + c12z
         hdiag[b] += h_ * (c23x * c23x + c23y * c23y + c23z * c23z)
         hdiag[c] += h_ * (c31x * c31x + c31y * c31y + c31z * c31z)
         hdiag[q] += h_ * (c12x * c12x + c12y * c12y + c12z * c12z)
         hdiag[a] += h_ * (ax_ * ax_ + ay_ * ay_ + az_ * az_)
-        g[b, 0] += s_ * c23x
-        g[b, 1] += s_ * c23y
-        g[b, 2] += s_ * c23z
-        g[c, 0] += s_ * c31x
-        g[c, 1] += s_ * c31y
-        g[c, 2] += s_ * c31z
-        g[q, 0] += s_ * c12x
-        g[q, 1] += s_ * c12y
-        g[q, 2] += s_ * c12z
-        g[a, 0] -= s_ * (c23x + c31x + c12x)
-        g[a, 1] -= s_ * (c23y + c31y + c12y)
-        g[a, 2] -= s_ * (c23z + c31z + c12z)
+        _scatter(g, a, b, c, q, s_, c23x, c23y, c23z, c31x, c31y, c31z, c12x, c12y, c12z)
     for s in range(e0.shape[0]):
         i = e0[s]
         j = e1[s]
@@ -102,35 +115,14 @@ def elastic_energy_grad(x: F64, e0: I64, e1: I64, d: F64, k0: F64, a2: float,
         g[j, 1] -= f * dy
         g[j, 2] -= f * dz
     for k in range(tets.shape[0]):
-        a = tets[k, 0]
-        b = tets[k, 1]
-        c = tets[k, 2]
-        q = tets[k, 3]
-        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
-        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
-        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
-        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
-        # c23 = v × w, c31 = w × u, c12 = u × v: gradients of 6V with respect to b, c, q
-        c23x, c23y, c23z = vy * wz - vz * wy, vz * wx - vx * wz, vx * wy - vy * wx
-        c31x, c31y, c31z = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
-        c12x, c12y, c12z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        a, b, c, q = tets[k, 0], tets[k, 1], tets[k, 2], tets[k, 3]
+        six_v, c23x, c23y, c23z, c31x, c31y, c31z, c12x, c12y, c12z = _tet(x, a, b, c, q)
         six_v0 = 6.0 * V0[k]
-        r = (c12x * wx + c12y * wy + c12z * wz) / six_v0
+        r = six_v / six_v0
         lr = r - 1.0                    # ½ κ|V0| (V/V0 − 1)²
         w += 0.5 * kv[k] * lr * lr
         s_ = kv[k] * lr / six_v0
-        g[b, 0] += s_ * c23x
-        g[b, 1] += s_ * c23y
-        g[b, 2] += s_ * c23z
-        g[c, 0] += s_ * c31x
-        g[c, 1] += s_ * c31y
-        g[c, 2] += s_ * c31z
-        g[q, 0] += s_ * c12x
-        g[q, 1] += s_ * c12y
-        g[q, 2] += s_ * c12z
-        g[a, 0] -= s_ * (c23x + c31x + c12x)
-        g[a, 1] -= s_ * (c23y + c31y + c12y)
-        g[a, 2] -= s_ * (c23z + c31z + c12z)
+        _scatter(g, a, b, c, q, s_, c23x, c23y, c23z, c31x, c31y, c31z, c12x, c12y, c12z)
     return w
 
 
@@ -250,12 +242,4 @@ def contact(p: F64, k: float, band: float, R: F64, s: F64, t: F64, Rj: F64, cpt:
 def volume_ratios(x: F64, tets: I64, V0: F64, out: F64) -> None:
     """V/V0 of every tetrahedron at ``x`` into ``out`` (T,)."""
     for k in range(tets.shape[0]):
-        a = tets[k, 0]
-        b = tets[k, 1]
-        c = tets[k, 2]
-        q = tets[k, 3]
-        ax, ay, az = x[a, 0], x[a, 1], x[a, 2]
-        ux, uy, uz = x[b, 0] - ax, x[b, 1] - ay, x[b, 2] - az
-        vx, vy, vz = x[c, 0] - ax, x[c, 1] - ay, x[c, 2] - az
-        wx, wy, wz = x[q, 0] - ax, x[q, 1] - ay, x[q, 2] - az
-        out[k] = ((uy * vz - uz * vy) * wx + (uz * vx - ux * vz) * wy + (ux * vy - uy * vx) * wz) / (6.0 * V0[k])
+        out[k] = _tet(x, tets[k, 0], tets[k, 1], tets[k, 2], tets[k, 3])[0] / (6.0 * V0[k])
