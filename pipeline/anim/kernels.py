@@ -180,6 +180,16 @@ def _canonical(p: F64, i: int, R: F64, s: F64, t: F64, Rj: F64, cpt: F64) -> tup
     return qx, qy, qz, jx, jy, jz
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _in_ellipsoid(e: int, qx: float, qy: float, qz: float, jx: float, jy: float, jz: float, centres: F64,
+                  axes: F64, jaw: BOOL) -> tuple[float, float, float]:
+    """A point's coordinates normalised by ellipsoid ``e`` ((q − c)/a), taken in the jaw's frame for a
+    jaw ellipsoid and in the skull's otherwise."""
+    if jaw[e]:
+        return (jx - centres[e, 0]) / axes[e, 0], (jy - centres[e, 1]) / axes[e, 1], (jz - centres[e, 2]) / axes[e, 2]
+    return (qx - centres[e, 0]) / axes[e, 0], (qy - centres[e, 1]) / axes[e, 1], (qz - centres[e, 2]) / axes[e, 2]
+
+
 @njit(cache=True, nogil=True)
 def inside_value(p: F64, R: F64, s: F64, t: F64, Rj: F64, cpt: F64,
                  centres: F64, axes: F64, jaw: BOOL) -> F64:
@@ -190,13 +200,7 @@ def inside_value(p: F64, R: F64, s: F64, t: F64, Rj: F64, cpt: F64,
         qx, qy, qz, jx, jy, jz = _canonical(p, i, R, s, t, Rj, cpt)
         best = np.inf
         for e in range(centres.shape[0]):
-            if jaw[e]:
-                ux, uy, uz = jx, jy, jz
-            else:
-                ux, uy, uz = qx, qy, qz
-            a0 = (ux - centres[e, 0]) / axes[e, 0]
-            a1 = (uy - centres[e, 1]) / axes[e, 1]
-            a2 = (uz - centres[e, 2]) / axes[e, 2]
+            a0, a1, a2 = _in_ellipsoid(e, qx, qy, qz, jx, jy, jz, centres, axes, jaw)
             v = a0 * a0 + a1 * a1 + a2 * a2
             if v < best:
                 best = v
@@ -213,13 +217,7 @@ def contact(p: F64, k: float, band: float, R: F64, s: F64, t: F64, Rj: F64, cpt:
     for i in range(p.shape[0]):
         qx, qy, qz, jx, jy, jz = _canonical(p, i, R, s, t, Rj, cpt)
         for e in range(centres.shape[0]):
-            if jaw[e]:
-                ux, uy, uz = jx, jy, jz
-            else:
-                ux, uy, uz = qx, qy, qz
-            a0 = (ux - centres[e, 0]) / axes[e, 0]
-            a1 = (uy - centres[e, 1]) / axes[e, 1]
-            a2 = (uz - centres[e, 2]) / axes[e, 2]
+            a0, a1, a2 = _in_ellipsoid(e, qx, qy, qz, jx, jy, jz, centres, axes, jaw)
             r = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             if r >= 1.0 + band:
                 continue
