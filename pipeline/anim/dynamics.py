@@ -410,9 +410,6 @@ class _Solver:
             ratio = self.springs.corner_ratios(z)
         return z, ratio
 
-    def kinetic_energy(self) -> float:
-        return float(0.5 * (self.m * (self.v**2).sum(1)).sum())
-
 
 class SymplecticEuler(_Solver):
     """The paper's semi-implicit Euler (reference). ``dt`` must be below the stability limit."""

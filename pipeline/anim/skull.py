@@ -227,25 +227,6 @@ class Skull:
         return {"rotation_deg": euler_xyz(self.R).round(4).tolist(), "scale": self.s.round(5).tolist(),
                 "translation_mm": self.t.round(4).tolist()}
 
-    def surface_mesh(self, segments: int = 16) -> tuple[F64, NDArray[np.int64]]:
-        """Triangle soup of all ellipsoids (model mm, current jaw) for display."""
-        th, ph = np.meshgrid(np.linspace(0, np.pi, segments // 2 + 1), np.linspace(0, 2 * np.pi, segments + 1))
-        unit = np.stack([np.sin(th) * np.cos(ph), np.cos(th), np.sin(th) * np.sin(ph)], -1).reshape(-1, 3)
-        nr, nc = th.shape
-        idx = np.arange(nr * nc).reshape(nr, nc)
-        quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
-        tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-        verts, faces = [], []
-        Rj = self._jaw_rot(self.jaw_deg)
-        for k, (c, a, jaw) in enumerate(zip(self.centres, self.axes, self.jaw_part, strict=True)):
-            q = c + unit * a
-            if jaw:
-                q = (q - CONDYLE_AXIS_POINT) @ Rj.T + CONDYLE_AXIS_POINT
-            verts.append(self.to_model(q))
-            faces.append(tri + k * len(unit))
-        return np.concatenate(verts), np.concatenate(faces)
-
-
 def fit_skull(landmarks: dict[str, F64], override: dict[str, Any] | None = None) -> Skull:
     """Fit the generic skull to a face's landmarks (model mm); ``override`` may set any of
     ``rotation_deg`` (3, rx ry rz), ``scale`` (3) and ``translation_mm`` (3) by hand."""
