@@ -229,12 +229,18 @@ def _adjacency(edges: I64, nv: int) -> sp.csr_matrix:
                          shape=(nv, nv))
 
 
-def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], params: SkinParams) -> Skin:
+def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], params: SkinParams,
+               merge: bool = True) -> Skin:
     """Assemble the lattice from a surface mesh (model mm, counter-clockwise from outside).
 
     ``depth_fn(welded_vertices, outward_normals) -> depth (nv,) mm`` gives the soft-tissue depth.
+    ``merge`` welds coincident vertices (UV seams); without it vertices that coincide stay apart
+    (the two sides of a cut).
     """
-    v, weld = weld_vertices(vertices)
+    if merge:
+        v, weld = weld_vertices(vertices)
+    else:
+        v, weld = np.asarray(vertices, dtype=np.float64), np.arange(len(vertices), dtype=np.int64)
     f = weld[np.asarray(faces, dtype=np.int64)]
     f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
     if len(f) == 0:
