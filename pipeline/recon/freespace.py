@@ -7,9 +7,11 @@ view B by the registered poses, it lies in front of B's surface along B's ray by
 max(``min_mm``, ``k_sigma`` · σ) measured across the surface (σ: both samples' measured depth
 noise projected on the normal, as in the ICP weights). The test is one-sided: a sample behind B's
 surface is occluded in B or B's own spike is in front of it, and is never flagged. Only where B
-measured the surface well (its local quadratics at all four corners, seen at most
-``max_incidence_deg`` obliquely) is it applied, and only to A's samples next to an edge (a missing
-sample or a depth step, `spikes.edge_samples`), where the spikes are.
+measured the surface (its local quadratics at all four corners, seen at most ``max_incidence_deg``
+obliquely) is it applied, and only to A's samples next to an edge (a missing sample or a depth
+step, `spikes.edge_samples`), where the spikes are. B's quadratics are the ICP's (from at least
+12 of the 5×5 neighbours); where B has too few for those, next to its own holes and silhouettes,
+the spike stage's robust fit from fewer neighbours stands in (`target_quadrics`).
 
 Flagged samples are moved along their own ray onto the robust quadratic of their neighbours (the
 spike stage's fit, without the flagged samples) and deleted where that fit has too little support.
@@ -38,7 +40,9 @@ class FreeSpaceConfig:
     max_incidence_deg: the other view's surface must be seen at most this obliquely there;
     target_variance: variance of the other view's fitted surface relative to one sample's;
     edges_only: test only samples next to a missing sample or a depth step (`spikes.edge_samples`):
-    elsewhere the test found 2 spikes for 73 good samples over seven simulated subjects."""
+    elsewhere the test found 2 spikes for 73 good samples over seven simulated subjects;
+    fallback_support: where the other view has no ICP quadric, its robust 5×5 quadric from at least
+    this many neighbours is its surface (0: no fallback, such places are not tested)."""
 
     enabled: bool = True
     k_sigma: float = 2.5
@@ -46,6 +50,7 @@ class FreeSpaceConfig:
     max_incidence_deg: float = 70.0
     target_variance: float = 0.2
     edges_only: bool = True
+    fallback_support: int = 7
 
 
 @dataclass
@@ -57,6 +62,27 @@ class FreeSpaceResult:
     report: dict[str, object] = field(default_factory=dict)
 
 
+def target_quadrics(view: IcpView, min_support: int) -> F64 | None:
+    """(H, W, 6) local quadratics of a view's surface (`spikes.LocalFit.coef`, range pixels about each
+    sample): the ICP's, and where it has none (too few neighbours: beside the view's holes and
+    silhouettes, where other views' spikes are looked for) the robust fit of the samples there with
+    at least ``min_support`` inliers. None if the view has no quadrics (ICP on raw samples)."""
+    if view.quadric is None or min_support <= 0:
+        return view.quadric
+    z = view.points[..., 2]
+    valid = np.isfinite(z) & (view.confidence > 0)
+    need = valid & ~np.isfinite(view.quadric[..., 0])
+    if not need.any():
+        return view.quadric
+    fit = local_fit(np.where(valid, z, np.nan), valid, SpikeConfig(), float(np.median(view.sigma_mm[valid])),
+                    only=need, include_centre=True)
+    assert fit.coef is not None
+    ok = need & (fit.support >= min_support)
+    out = view.quadric.copy()
+    out[ok] = fit.coef[ok]
+    return out
+
+
 def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
                           config: FreeSpaceConfig, views: dict[str, IcpView] | None = None) -> dict[str, BoolGrid]:
     """(H, W) per view: samples lying in front of another view's surface along that view's rays.
@@ -64,6 +90,7 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
     if views is None:
         views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
     cos_min = np.cos(np.radians(config.max_incidence_deg))
+    quadrics = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
         cand = va.usable
@@ -74,14 +101,15 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
         pm = apply(T_model_from_scanner[a], pa)
         flag = np.zeros(len(pa), dtype=bool)
         for b, vb in views.items():
-            if b == a or vb.quadric is None:
+            qb = quadrics[b]
+            if b == a or qb is None:
                 continue
             Tb = T_model_from_scanner[b]
             pb = apply(invert(Tb), pm)
             front = pb[:, 2] > 1.0  # in front of B's scanner (only such points project into its image)
             pb[~front] = [0.0, 0.0, 1.0]
             uv = project_points(pb, K)
-            q, ok = sample_quadrics(vb.quadric, uv, K)
+            q, ok = sample_quadrics(qb, uv, K)
             nb, ok_n = sample_grid(vb.normals, uv)
             sb, _ = sample_grid(vb.sigma_mm[..., None], uv)
             ok &= ok_n

@@ -17,11 +17,12 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   grows with distance, defocus and a weak laser return). A sample behind its surface is never a
   spike, which halves the false alarms of a two-sided test at the same threshold.
 
-- on samples next to an edge (a missing sample or a depth step within one pixel, derived from the
-  range image; the spikes sit at depth and reflectance edges), a second prediction along the
-  straightest of the four grid lines through the sample (a 1-D leave-one-out quadratic) catches
-  the spikes inside one-pixel grooves and on one-pixel ridges (lip slit, nostril rims, silhouette
-  columns), which a 5×5 surface smooths over.
+- a second prediction along the straightest of the four grid lines through the sample (a 1-D
+  leave-one-out quadratic) catches the spikes inside one-pixel grooves and on one-pixel ridges
+  (lip slit, nostril rims, silhouette columns), which a 5×5 surface smooths over. Next to an edge
+  (a missing sample or a depth step within one pixel, derived from the range image; the spikes sit
+  at depth and reflectance edges) a small margin flags; elsewhere, where fine relief puts good
+  samples half a millimetre off a grid line, only a large one does.
 
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
@@ -56,7 +57,9 @@ class SpikeConfig:
     (`crease_prediction`) on samples within one pixel of a missing sample or of a 4-neighbour depth
     step over ``edge_jump_mm``: a spike when in front of the straightest grid line's 1-D prediction
     by more than max(``crease_mm``, ``crease_k_sigma`` · σ) (σ: the view's median fit RMS), that
-    line's curvature term being below ``crease_curvature_mm``; untrusted_factor: a sample whose fit
+    line's curvature term being below ``crease_curvature_mm``; crease_interior_mm: the same test's
+    margin on the other samples (0.75 mm there flags fine relief; this one flagged 2 spikes for 4 good
+    samples over seven simulated subjects); untrusted_factor: a sample whose fit
     disagrees with its 3×3 median (an extrapolation past a silhouette) is a spike only when in front
     of the fit by more than this many thresholds, or also in front of the median.
     """
@@ -73,6 +76,7 @@ class SpikeConfig:
     crease_mm: float = 0.75
     crease_k_sigma: float = 5.0
     crease_curvature_mm: float = 0.5
+    crease_interior_mm: float = 1.5
     untrusted_factor: float = 1.5
 
 
@@ -247,11 +251,12 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
         # one-sided, along the ray: a spike is always in front of the surface (smaller depth)
         flagged = fit_ok & in_mesh & (fit.pred - z > thr)
     # creases and silhouettes, where the spikes are: the 5×5 surface cannot follow a one-pixel groove
-    # or ridge, the straightest grid line through the sample can (only next to an edge: elsewhere it
-    # adds false alarms on fine relief and finds almost no spike)
+    # or ridge, the straightest grid line through the sample can (with a small margin only next to an
+    # edge: elsewhere that margin flags fine relief and finds almost no spike)
     line, curv = crease_prediction(np.where(valid & ~flagged, z, np.nan))
-    crease = (in_mesh & ~flagged & edge_samples(z, config.edge_jump_mm) & (curv < config.crease_curvature_mm)
-              & (line - z > max(config.crease_mm, config.crease_k_sigma * sigma)))
+    margin = np.where(edge_samples(z, config.edge_jump_mm), config.crease_mm, config.crease_interior_mm)
+    crease = (in_mesh & ~flagged & (curv < config.crease_curvature_mm)
+              & (line - z > np.maximum(margin, config.crease_k_sigma * sigma)))
     fit.pred = np.where(crease, line, fit.pred)
     flagged |= crease
     # too few neighbours for a surface fit (hole borders, silhouettes): judged in front of the 3×3
