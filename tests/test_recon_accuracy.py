@@ -124,10 +124,10 @@ def test_texture(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) ->
     for view, t in acc["texture"].items():
         if isinstance(t, dict):
             assert t["psnr_lit_db"] >= 30.0, view
-    # no triangle in the face region is left untextured
+    # every triangle in the face region is seen by some view (none needs the inpainting)
     m = res.model
     face_tri = face_region(truth, head_frame(res, truth, m.vertices[m.faces].mean(axis=1)))
-    assert not np.any(res.texture.untextured & face_tri)
+    assert not np.any(res.texture.inpainted & face_tri)
 
 
 def test_outputs_and_report(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

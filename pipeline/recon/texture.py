@@ -6,12 +6,21 @@ vertex is split, so the mesh the animation builds springs on is the mesh that is
 stretch is reported. Each texel is placed on the final mesh by rendering the mesh into the atlas
 (pipeline.render), then coloured from every view that sees it:
 
-- visibility: depth test against the final mesh rendered from that view's camera;
+- visibility: per texel, a one-sided depth test against the final mesh rendered from that view's
+  camera (hidden only by a nearer surface; the tolerance grows with the texel's obliqueness), so
+  texels at a silhouette, the mesh border or on triangles smaller than a pixel count as seen;
 - weight: cos(viewing angle)^p × a ramp on the distance to depth discontinuities in that render;
 - exposure: per-view, per-channel gains matched to the reference view on texels both see well;
 - de-lighting: each view's image is divided by the Lambertian shading of the capture lights (fixed
   to the scanner, so they light every view differently); what is blended is then the surface
   colour, and views agree where they overlap instead of carrying their own shading into the blend.
+
+Triangles that hold no texel centre are read through the texel nearest their UV centroid; at the
+chart's border that texel is sampled at the triangle's centroid. Texels on the mesh that no view
+sees (back-facing to every camera or hidden in all views) are inpainted by a harmonic fill on the
+surface from the seen texels around them; the triangles with none of their texels seen are
+reported as ``inpainted`` with their count and area. The margin off the chart is padded with the
+nearest texel's colour.
 """
 
 from __future__ import annotations
@@ -21,6 +30,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage, sparse
+from scipy.sparse.linalg import spsolve
 
 from pipeline.geometry import Intrinsics, apply, invert, project_points
 from pipeline.recon.merge import SphereGrid, rasterize_on_grid, to_sphere
@@ -33,8 +44,8 @@ F64 = NDArray[np.float64]
 class TextureConfig:
     """texel_mm: texel size on the surface at the median radius; max_size: longest texture side;
     angle_power: exponent on cos(viewing angle); edge_ramp_px: RGB pixels from a depth discontinuity
-    to full weight; depth_tol_mm: visibility tolerance; min_cos: views more oblique only fill in
-    texels no better view sees."""
+    to full weight; depth_tol_mm: visibility tolerance before the slope term (see ``occluded``);
+    min_cos: views more oblique only fill in texels no better view sees."""
 
     texel_mm: float = 0.5
     max_size: int = 2048
@@ -58,7 +69,7 @@ class TextureResult:
     uv: F64  # (N, 2) OBJ convention (v = 0 at the bottom row)
     texture: NDArray[np.uint8]  # (H, W, 3) RGB
     report: dict[str, object]
-    untextured: NDArray[np.bool_]  # (M,) faces with texels but none seen by any view
+    inpainted: NDArray[np.bool_]  # (M,) triangles no view sees, coloured by the harmonic fill
 
 
 @dataclass
@@ -107,6 +118,78 @@ def bilinear(img: NDArray[np.uint8], uv: F64) -> F64:
     return np.asarray(out.reshape(-1, 3)[:n], dtype=np.float64)
 
 
+def occluded(zmap: F64, z: F64, cosv: F64, f_px: float, tol_mm: float) -> NDArray[np.bool_]:
+    """Depth test of points at camera depth ``z`` (mm) against the depth render ``zmap`` sampled at
+    their nearest pixel centres: occluded only where a surface lies nearer than the point. A pixel
+    with no surface, or a farther one (the point's surface ends within the pixel: silhouettes, mesh
+    border, triangles smaller than a pixel), hides nothing. The tolerance is ``tol_mm`` (range noise
+    and mesh-to-surface error) plus the depth change of the point's own surface over the half pixel
+    diagonal between its ray and the pixel centre's, at its obliqueness (tan of the viewing angle,
+    capped at 5: more oblique texels barely weigh)."""
+    tan = np.sqrt(np.clip(1.0 - cosv**2, 0.0, 1.0)) / np.maximum(np.abs(cosv), 0.2)
+    tol = tol_mm + 0.71 * z / f_px * tan
+    return np.asarray(np.isfinite(zmap) & (zmap < z - tol))
+
+
+def harmonic_fill(colour: F64, known: NDArray[np.bool_], domain: NDArray[np.bool_], points: F64) -> F64:
+    """Inpaint the ``domain & ~known`` texels of ``colour`` (H, W, C) by the discrete harmonic
+    interpolation on the surface: each unknown texel is the weighted mean of its 4-neighbours in the
+    domain, with weights 1/|ΔP|² from the texels' surface points ``points`` (H, W, 3) mm (the atlas's
+    stretch is the surface's metric), while the known texels stay fixed. The fill is smooth and
+    follows the colour gradient across a patch instead of copying the nearest texel's colour. A
+    patch with no known texel next to it takes the colour of the nearest known one."""
+    out = colour.copy()
+    unknown = domain & ~known
+    n = int(unknown.sum())
+    if n == 0 or not known.any():
+        return out
+    h, w = unknown.shape
+    idx = np.full((h, w), -1, dtype=np.int64)
+    idx[unknown] = np.arange(n)
+    flat = colour.reshape(h * w, -1)
+    nearest = flat[nearest_known(known)[unknown.ravel()]]
+    rows, cols, vals = [], [], []
+    diag = np.zeros(n)
+    rhs = np.zeros((n, flat.shape[1]))
+    sourced = np.zeros(n, dtype=bool)  # next to a known texel
+    ui, uj = np.nonzero(unknown)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        qi, qj = ui + dy, uj + dx
+        ok = (qi >= 0) & (qj >= 0) & (qi < h) & (qj < w)
+        ok[ok] = domain[qi[ok], qj[ok]]
+        ii, jj, qi, qj = ui[ok], uj[ok], qi[ok], qj[ok]
+        wt = 1.0 / np.maximum(np.sum((points[ii, jj] - points[qi, qj]) ** 2, axis=1), 1e-6)
+        p, q = idx[ii, jj], idx[qi, qj]
+        np.add.at(diag, p, wt)
+        free = q >= 0
+        rows.append(p[free])
+        cols.append(q[free])
+        vals.append(-wt[free])
+        np.add.at(rhs, p[~free], wt[~free, None] * flat[qi[~free] * w + qj[~free]])
+        sourced[p[~free]] = True
+    # a patch with no known texel next to it has no boundary: it is tied to the nearest known colour
+    lab, _ = ndimage.label(unknown)
+    has_source = np.zeros(int(lab.max()) + 1, dtype=bool)
+    has_source[lab[ui, uj][sourced]] = True
+    tether = np.where(has_source[lab[ui, uj]], 0.0, 1e-3 * max(float(diag.mean()), 1e-12))
+    A = sparse.csr_matrix((np.concatenate(vals + [diag + tether]),
+                           (np.concatenate(rows + [np.arange(n)]), np.concatenate(cols + [np.arange(n)]))),
+                          shape=(n, n))
+    sol = spsolve(A.tocsc(), rhs + tether[:, None] * nearest)
+    out.reshape(h * w, -1)[np.flatnonzero(unknown.ravel())] = np.asarray(sol).reshape(n, -1)
+    return out
+
+
+def nearest_known(known: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Flat index (H·W,) of the nearest ``known`` texel of every texel (itself where known)."""
+    _, lab = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
+                                             labelType=cv2.DIST_LABEL_PIXEL)
+    order = np.zeros(int(lab.max()) + 1, dtype=np.int64)
+    src = np.flatnonzero(known.ravel())
+    order[lab.ravel()[src]] = src  # labels number the known texels in scan order
+    return order[lab.ravel()]
+
+
 def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, views: list[ViewImage],
                   K_range: Intrinsics, config: TextureConfig) -> TextureResult:
     """Stage 7. vertices/faces: final mesh, model frame; views: RGB images with their final poses."""
@@ -122,15 +205,30 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     finally:
         ren.release()
     inside = tri >= 0
-    P = np.zeros((th, tw, 3))
     Phi = phi0 + tstep * np.arange(tw)[None, :]
     Psi = psi0 - tstep * np.arange(th)[:, None]
     d = np.stack(np.broadcast_arrays(np.cos(Psi) * np.sin(Phi), np.sin(Psi), np.cos(Psi) * np.cos(Phi)), -1)
     P = grid.centre + np.where(inside, radius, r_med)[..., None] * d
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    fn = cross / np.maximum(2.0 * area, 1e-12)[:, None]
     N = np.where(inside[..., None], fn[np.maximum(tri, 0)], 0.0)
-    pts, nrm = P[inside], N[inside]
+    # conservative sampling of the triangles that hold no texel centre: each is read through the
+    # texel nearest its UV centroid. Inside the chart that texel lies on a neighbour at most ~0.7
+    # texel away and is sampled anyway; off the chart (at the border) it is sampled at the
+    # triangle's centroid, so border slivers show their own colour, not the padding's.
+    rasterised = np.zeros(len(faces), dtype=bool)
+    rasterised[tri[inside]] = True
+    small = np.flatnonzero(~rasterised)
+    cuv = uv[faces[small]].mean(axis=1)
+    small_texel = (np.clip(np.floor((1.0 - cuv[:, 1]) * th), 0, th - 1).astype(np.int64) * tw
+                   + np.clip(np.floor(cuv[:, 0] * tw), 0, tw - 1).astype(np.int64))
+    off_chart = ~inside.ravel()[small_texel]
+    margin_texel, first = np.unique(small_texel[off_chart], return_index=True)
+    margin_tri = small[off_chart][first]
+    sample_texel = np.concatenate([np.flatnonzero(inside.ravel()), margin_texel])
+    pts = np.concatenate([P[inside], vertices[faces[margin_tri]].mean(axis=1)])
+    nrm = np.concatenate([N[inside], fn[margin_tri]])
     K = K_range.rgb()
     cols, wts, shades = [], [], []
     ren = Renderer(400, 400)
@@ -146,9 +244,9 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
             ui, vi = np.rint(uvp[:, 0]).astype(int), np.rint(uvp[:, 1]).astype(int)
             inimg = (ui >= 0) & (vi >= 0) & (ui < 400) & (vi < 400)
             zmap = depth[np.clip(vi, 0, 399), np.clip(ui, 0, 399)]
-            visible = inimg & np.isfinite(zmap) & (np.abs(zmap - ps[:, 2]) < config.depth_tol_mm)
             ray = ps / np.linalg.norm(ps, axis=1, keepdims=True)
             cosv = -np.sum((nrm @ T_s_from_m[:3, :3].T) * ray, axis=1)
+            visible = inimg & ~occluded(zmap, ps[:, 2], cosv, K.fx, config.depth_tol_mm)
             # distance (RGB px) to a depth discontinuity or the silhouette in the render
             dz = np.nan_to_num(depth, nan=1e6)
             gy, gx = np.abs(np.diff(dz, axis=0, prepend=dz[:1])), np.abs(np.diff(dz, axis=1, prepend=dz[:, :1]))
@@ -195,31 +293,24 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
         seen = wts[ri] > 0.2
         brightness = float(np.median(shades[ri][seen])) if seen.any() else 1.0
     C = brightness * np.einsum("kn,knc->nc", W, np.stack(cols)) / np.maximum(wsum, 1e-12)[:, None]
-    tex = np.zeros((th, tw, 3), dtype=np.float64)
-    covered = np.zeros((th, tw), dtype=bool)
-    idx = np.flatnonzero(inside.ravel())
-    tex.reshape(-1, 3)[idx] = C
-    covered.ravel()[idx[wsum > 0]] = True
-    # texels seen by no view, and the margin outside the chart, take the colour of the nearest seen texel
-    tex8 = np.clip(tex, 0, 255).astype(np.uint8)
-    hole = (~covered).astype(np.uint8)
-    if covered.any():
-        _, lab = cv2.distanceTransformWithLabels(hole, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        src = np.flatnonzero(covered.ravel())
-        # labels number the zero pixels (covered texels) in scan order
-        order = np.zeros(lab.max() + 1, dtype=np.int64)
-        zero_lab = lab.ravel()[src]
-        order[zero_lab] = src
-        tex8 = tex8.reshape(-1, 3)[order[lab.ravel()]].reshape(th, tw, 3)
-    # per triangle: is any of its texels seen by a view?
+    tex = np.zeros((th * tw, 3))
+    covered = np.zeros(th * tw, dtype=bool)
+    tex[sample_texel] = C
+    covered[sample_texel[wsum > 0]] = True
+    # texels on the mesh that no view sees are inpainted from the seen ones around them; the
+    # margin off the chart is padded with the nearest colour
+    tex2 = harmonic_fill(tex.reshape(th, tw, 3), covered.reshape(th, tw), inside, P)
+    tex2 = tex2.reshape(-1, 3)[nearest_known(covered.reshape(th, tw) | inside)].reshape(th, tw, 3)
+    tex8 = np.clip(np.rint(tex2), 0, 255).astype(np.uint8)
+    # a triangle is seen when a view coloured one of its texels, or (no texel of its own) the one it reads
     seen_tri = np.zeros(len(faces), dtype=bool)
-    seen_tri[tri[covered & inside]] = True
-    rasterised = np.zeros(len(faces), dtype=bool)
-    rasterised[tri[inside]] = True
+    seen_tri[tri.ravel()[covered & inside.ravel()]] = True
+    seen_tri[small] = covered[small_texel]
+    inpainted = ~seen_tri
     report = {"texture_size": [th, tw], "texel_mm": float(tstep * r_med),
-              "texels_on_mesh": int(inside.sum()), "texels_unseen": int((inside & ~covered).sum()),
-              "triangles_untextured": int((rasterised & ~seen_tri).sum()),
-              "triangles_below_texel": int((~rasterised).sum()),
+              "texels_on_mesh": int(inside.sum()), "texels_inpainted": int((inside.ravel() & ~covered).sum()),
+              "triangles_inpainted": int(inpainted.sum()), "inpainted_area_mm2": float(area[inpainted].sum()),
+              "triangles_below_texel": int(len(small)), "border_triangles_sampled": int(len(margin_tri)),
               "exposure_gains": gains, "delight_brightness": brightness,
               "texels_by_view": {n: int((w > 0).sum()) for n, w in zip(names, wts, strict=True)}}
-    return TextureResult(uv=uv, texture=tex8, report=report, untextured=rasterised & ~seen_tri)
+    return TextureResult(uv=uv, texture=tex8, report=report, inpainted=inpainted)

@@ -202,10 +202,17 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
             out[name] = {"psnr_albedo_db": p_alb, "psnr_lit_db": p_lit, "gain": g_alb, "pixels": int(mask.sum())}
     finally:
         ren.release()
-    out["triangles_untextured"] = result.report["figures"]["texture"]["triangles_untextured"]
+    # triangles no view sees, coloured by the harmonic fill instead (whole mesh and face region)
+    tf = result.report["figures"]["texture"]
+    out["triangles_inpainted"] = tf["triangles_inpainted"]
+    out["inpainted_area_mm2"] = tf["inpainted_area_mm2"]
     m = result.model
     face_tri = face_region(truth, head_frame(result, truth, m.vertices[m.faces].mean(axis=1)))
-    out["face_triangles_untextured"] = int((result.texture.untextured & face_tri).sum())
+    inp = result.texture.inpainted & face_tri
+    area = 0.5 * np.linalg.norm(np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
+                                         m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]), axis=1)
+    out["face_triangles_inpainted"] = int(inp.sum())
+    out["face_inpainted_area_mm2"] = float(area[inp].sum())
     return out
 
 
@@ -636,8 +643,10 @@ def main() -> None:
                                                 for v in s["texture"].values() if isinstance(v, dict))),
         "texture_psnr_lit_db_min": float(min(v["psnr_lit_db"] for s in subs
                                              for v in s["texture"].values() if isinstance(v, dict))),
-        "untextured_triangles_max": worst(["texture", "triangles_untextured"]),
-        "face_untextured_triangles_max": worst(["texture", "face_triangles_untextured"]),
+        "inpainted_triangles_max": worst(["texture", "triangles_inpainted"]),
+        "inpainted_area_mm2_max": worst(["texture", "inpainted_area_mm2"]),
+        "face_inpainted_triangles_max": worst(["texture", "face_triangles_inpainted"]),
+        "face_inpainted_area_mm2_max": worst(["texture", "face_inpainted_area_mm2"]),
         "landmarks_missing_max": float(max(s[k]["clicked"] - s[k]["in_landmarks_json"] for s in subs
                                            for k in ("landmarks_1px_clicks", "landmarks_exact_clicks"))),
         "landmark_error_1px_median_mm_max": worst(["landmarks_1px_clicks", "median_mm"]),

@@ -1,0 +1,105 @@
+"""Texture stage (pipeline.recon.texture): the per-texel depth test, the harmonic inpainting of
+texels no view sees, and the whole stage on an analytic surface whose views are rendered here."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.geometry import Intrinsics, homogeneous, invert, rot_y
+from pipeline.recon.merge import SphereGrid, grid_mesh
+from pipeline.recon.texture import TextureConfig, ViewImage, build_texture, harmonic_fill, occluded
+from pipeline.render import Renderer
+
+K = Intrinsics.for_field_of_view(17.0)
+
+
+def test_depth_test_is_one_sided_with_a_slope_tolerance() -> None:
+    z = np.full(5, 900.0)
+    cosv = np.array([1.0, 1.0, 1.0, 1.0, 0.3])
+    # a surface 10 mm nearer hides the point; none at the pixel centre (the point's surface ends
+    # within the pixel), a farther one (silhouette) or its own surface do not
+    zmap = np.array([890.0, np.nan, 950.0, 899.5, 898.0])
+    f_px = 2 * K.fx  # RGB pixels: 0.67 mm per pixel at 900 mm
+    assert occluded(zmap, z, cosv, f_px, 1.0).tolist() == [True, False, False, False, False]
+    # the oblique point's own surface 2 mm nearer at the pixel centre is within the slope term
+    # (0.71 px × 0.67 mm/px × tan 72.5° ≈ 1.5 mm, + 1 mm); head-on the same 2 mm is an occluder
+    assert occluded(np.array([898.0]), np.array([900.0]), np.array([1.0]), f_px, 1.0).all()
+
+
+def test_harmonic_fill_follows_the_colour_gradient_on_a_stretched_chart() -> None:
+    h, w = 40, 50
+    i, j = np.mgrid[0:h, 0:w].astype(float)
+    # texel points 1.0 mm apart across, 0.4 mm down: the fill weighs neighbours by the surface metric
+    pts = np.stack([1.0 * j, 0.4 * i, 0.05 * j], -1)
+    colour = np.stack([2.0 * j + 10.0, 3.0 * i, 100.0 + 0.5 * j - i], -1)
+    known = np.ones((h, w), dtype=bool)
+    known[10:25, 12:30] = False
+    domain = np.ones((h, w), dtype=bool)
+    domain[:, 45:] = False  # off the chart: neither source nor fill
+    start = np.where(known[..., None], colour, 0.0)
+    out = harmonic_fill(start, known, domain, pts)
+    # a colour linear on the surface is harmonic: recovered exactly, not copied from the border
+    assert np.abs(out - colour)[~known].max() < 1e-6
+    assert np.array_equal(out[known], colour[known])
+    # a patch with no seen texel next to it keeps a finite colour (the nearest seen one)
+    known2 = known.copy()
+    known2[:, 40:45] = False
+    out2 = harmonic_fill(np.where(known2[..., None], colour, 0.0), known2, domain & (j < 41), pts)
+    assert np.all(np.isfinite(out2))
+
+
+def fin_grid() -> SphereGrid:
+    """A sphere cap (r 90 mm) with a 25 mm high fin along ψ at φ = 0: it hides the cap behind it."""
+    step = 0.008
+    phi = -0.7 + step * np.arange(176)
+    psi = 0.5 - step * np.arange(126)
+    P, _ = np.meshgrid(phi, psi)
+    rad = 90.0 + 25.0 * np.exp(-0.5 * (P / 0.05) ** 2)
+    return SphereGrid(np.zeros(3), -0.7, 0.5, step, rad, np.ones_like(rad), np.zeros(rad.shape, dtype=bool))
+
+
+def pattern(v: np.ndarray) -> np.ndarray:
+    """A smooth colour (0-1) of the model-frame position."""
+    return np.stack([0.5 + 0.3 * np.sin(v[:, 0] / 9.0), 0.5 + 0.3 * np.cos(v[:, 1] / 7.0),
+                     0.4 + 0.2 * np.sin((v[:, 0] + v[:, 1]) / 13.0)], axis=1)
+
+
+def test_every_triangle_a_view_sees_gets_its_colour_and_the_rest_is_inpainted() -> None:
+    g = fin_grid()
+    v, f, _ = grid_mesh(g)
+    f = f.astype(np.int64)
+    cols = pattern(v)
+    ren = Renderer(400, 400)
+    views, seen_in_render = [], np.zeros(len(f), dtype=bool)
+    try:
+        # one oblique view only (the scanner 1000 mm out on +Z, turned 55° about the vertical):
+        # the cap behind the fin is hidden from it
+        T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+            rot_y(55.0), np.zeros(3))
+        rr = ren.render(v, f, K.rgb(), T_cam_from_mesh=T_s_m, colors=cols, normals=np.zeros_like(v),
+                        outputs=("albedo", "tri_id"))
+        assert rr.albedo is not None and rr.tri_id is not None
+        seen_in_render[rr.tri_id[rr.tri_id >= 0]] = True
+        views.append(ViewImage("front", rr.albedo, invert(T_s_m)))
+    finally:
+        ren.release()
+    cfg = TextureConfig(delight=False, exposure=False)
+    tr = build_texture(v, f, g, views, K, cfg)
+    # a triangle whose surface covers a pixel centre of the image is seen: it is never inpainted
+    assert not np.any(tr.inpainted & seen_in_render)
+    # the hidden side of the fin is inpainted, and reported with its area
+    assert tr.report["triangles_inpainted"] == int(tr.inpainted.sum()) > 100
+    assert float(tr.report["inpainted_area_mm2"]) > 50.0  # type: ignore[arg-type]
+    # colours: the seen triangles carry the image's colour, the inpainted ones a smooth fill within
+    # the range of the colours around them
+    h, w = tr.texture.shape[:2]
+    uv = tr.uv[f].mean(axis=1)
+    px = tr.texture[np.clip(((1.0 - uv[:, 1]) * h).astype(int), 0, h - 1),
+                    np.clip((uv[:, 0] * w).astype(int), 0, w - 1)].astype(float)
+    want = 255.0 * cols[f].mean(axis=1)
+    err = np.abs(px - want).max(axis=1)
+    good = seen_in_render & ~tr.inpainted
+    assert np.median(err[good]) < 4.0
+    # the fill is harmonic: no colour beyond those of the seen texels it grows from
+    lo, hi = px[~tr.inpainted].min(axis=0), px[~tr.inpainted].max(axis=0)
+    assert np.all((px[tr.inpainted] >= lo) & (px[tr.inpainted] <= hi))
