@@ -42,7 +42,8 @@ class FreeSpaceConfig:
     edges_only: test only samples next to a missing sample or a depth step (`spikes.edge_samples`):
     elsewhere the test found 2 spikes for 73 good samples over seven simulated subjects;
     fallback_support: where the other view has no ICP quadric, its robust 5×5 quadric from at least
-    this many neighbours is its surface (0: no fallback, such places are not tested)."""
+    this many neighbours is its surface (0: no fallback, such places are not tested);
+    fallback_variance: that fit's variance relative to one sample's (as ``target_variance``)."""
 
     enabled: bool = True
     k_sigma: float = 2.5
@@ -51,6 +52,7 @@ class FreeSpaceConfig:
     target_variance: float = 0.2
     edges_only: bool = True
     fallback_support: int = 7
+    fallback_variance: float = 1.0
 
 
 @dataclass
@@ -62,25 +64,27 @@ class FreeSpaceResult:
     report: dict[str, object] = field(default_factory=dict)
 
 
-def target_quadrics(view: IcpView, min_support: int) -> F64 | None:
+def target_quadrics(view: IcpView, min_support: int) -> tuple[F64 | None, BoolGrid]:
     """(H, W, 6) local quadratics of a view's surface (`spikes.LocalFit.coef`, range pixels about each
     sample): the ICP's, and where it has none (too few neighbours: beside the view's holes and
     silhouettes, where other views' spikes are looked for) the robust fit of the samples there with
-    at least ``min_support`` inliers. None if the view has no quadrics (ICP on raw samples)."""
+    at least ``min_support`` inliers; and (H, W) which are those fallback fits. None if the view has
+    no quadrics (ICP on raw samples)."""
+    none = np.zeros(view.usable.shape, dtype=bool)
     if view.quadric is None or min_support <= 0:
-        return view.quadric
+        return view.quadric, none
     z = view.points[..., 2]
     valid = np.isfinite(z) & (view.confidence > 0)
     need = valid & ~np.isfinite(view.quadric[..., 0])
     if not need.any():
-        return view.quadric
+        return view.quadric, none
     fit = local_fit(np.where(valid, z, np.nan), valid, SpikeConfig(), float(np.median(view.sigma_mm[valid])),
                     only=need, include_centre=True)
     assert fit.coef is not None
     ok = need & (fit.support >= min_support)
     out = view.quadric.copy()
     out[ok] = fit.coef[ok]
-    return out
+    return out, ok
 
 
 def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
@@ -90,7 +94,7 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
     if views is None:
         views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
     cos_min = np.cos(np.radians(config.max_incidence_deg))
-    quadrics = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
+    targets = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
         cand = va.usable
@@ -101,7 +105,7 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
         pm = apply(T_model_from_scanner[a], pa)
         flag = np.zeros(len(pa), dtype=bool)
         for b, vb in views.items():
-            qb = quadrics[b]
+            qb, fallback = targets[b]
             if b == a or qb is None:
                 continue
             Tb = T_model_from_scanner[b]
@@ -111,7 +115,7 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
             uv = project_points(pb, K)
             q, ok = sample_quadrics(qb, uv, K)
             nb, ok_n = sample_grid(vb.normals, uv)
-            sb, _ = sample_grid(vb.sigma_mm[..., None], uv)
+            sb, _ = sample_grid(np.stack([vb.sigma_mm, fallback.astype(np.float64)], axis=-1), uv)
             ok &= ok_n
             nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
             ray_b = pb / pb[:, 2:3]  # (x_n, y_n, 1) of B's ray through the sample
@@ -122,7 +126,9 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
             seen = ok & front & (gb / np.linalg.norm(ray_b, axis=1) > cos_min)
             # along B's ray, depth in front of B's surface; across the surface: × |n·ray| (ray z = 1)
             ahead = (q[:, 2] - pb[:, 2]) * gb
-            sigma = np.sqrt((sa * ga) ** 2 + config.target_variance * (sb[:, 0] * gb) ** 2)
+            # a fallback fit from few samples carries more of one sample's noise than a full one
+            var_b = config.target_variance + (config.fallback_variance - config.target_variance) * sb[:, 1]
+            sigma = np.sqrt((sa * ga) ** 2 + var_b * (sb[:, 0] * gb) ** 2)
             flag |= seen & (ahead > np.maximum(config.min_mm, config.k_sigma * sigma))
         grid = np.zeros(cand.shape, dtype=bool)
         grid[cand] = flag

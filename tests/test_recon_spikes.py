@@ -1,0 +1,105 @@
+"""Spike tests on analytic surfaces: the crease line away from edges, and the free-space test's
+fallback surface where the other view has too few samples for its ICP quadric."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from pipeline.geometry import apply, homogeneous, rot_y
+from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, target_quadrics
+from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
+from pipeline.recon.register import RegistrationConfig, prepare_icp_view
+from pipeline.recon.spikes import SpikeConfig, edge_samples, remove_spikes
+from tests.test_recon_stages import K, sphere_depth
+
+
+def test_crease_line_away_from_edges_needs_a_wide_margin() -> None:
+    """Away from any edge the crease line flags a sample only by ``crease_interior_mm``: a 2 mm spike
+    at the bottom of a V-shaped groove (across it no grid line is straight, along it one is) is
+    found; good samples on a fine one-pixel ridge (0.8 mm proud, the scale of a wrinkle: across it
+    the grid line is straight and the sample 0.8 mm in front of it) are not. The 5×5 test is
+    switched off (k_sigma = inf) to see the crease test alone."""
+    z = sphere_depth()
+    rng = np.random.default_rng(11)
+    zn = z + rng.normal(0, 0.1, z.shape)
+    zn[70:130, 99:102] += [0.75, 1.5, 0.75]  # a groove, 1.5 mm deep at column 100
+    zn[70:130, 115] -= 0.8  # a ridge one column wide, 0.8 mm high
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[[80, 95, 120], 100] = True
+    zn[spikes] -= 2.0
+    assert not edge_samples(zn, SpikeConfig().edge_jump_mm)[70:130, 95:120].any()
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    crease_only = SpikeConfig(k_sigma=np.inf)
+    plain = remove_spikes(mesh, RangeMeshConfig(), dataclasses.replace(crease_only, crease_interior_mm=np.inf))
+    assert not plain.removed.any()
+    r = remove_spikes(mesh, RangeMeshConfig(), crease_only)
+    assert r.removed[spikes].all()
+    assert not r.removed[~spikes].any()  # the ridge and the groove's sides stay
+    # refilled onto the groove's line, back at the groove's depth
+    assert np.abs(r.mesh.points[..., 2][spikes] - (z[spikes] + 1.5)).max() < 0.4
+
+
+def two_views_with_a_strip() -> tuple[dict[str, RangeMesh], dict[str, np.ndarray], np.ndarray, np.ndarray,
+                                       np.ndarray]:
+    """A sphere seen from the front and from 30° to the side; the side view has lost everything in
+    a rectangle but a strip two rows high (as between a nostril and the nose side), so no sample
+    there has the 12 neighbours of an ICP quadric. Returns meshes, poses (model_from_scanner), the
+    true front depth, the front mask whose surface the side view sees only through the strip, and
+    the side view's strip."""
+    rng = np.random.default_rng(4)
+    z = sphere_depth()
+    poses: dict[str, np.ndarray] = {}
+    zs: dict[str, np.ndarray] = {}
+    strip = np.zeros(z.shape, dtype=bool)
+    for name, ang in (("front", 0.0), ("right45", 30.0)):
+        zn = z + rng.normal(0, 0.1, z.shape)
+        if name == "right45":
+            zn[90:130, 80:120] = np.nan
+            zn[110:112, 80:120] = (z + rng.normal(0, 0.1, z.shape))[110:112, 80:120]
+            strip[110:112, 82:118] = True
+        zs[name] = zn
+        T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+            rot_y(ang), np.zeros(3))
+        poses[name] = np.linalg.inv(T_s_m)
+    # front samples whose true point projects between the strip's samples in the side view
+    v, u = np.mgrid[0:200, 0:200].astype(float)
+    pts = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], -1).reshape(-1, 3)
+    pb = apply(np.linalg.inv(poses["right45"]) @ poses["front"], pts)
+    with np.errstate(invalid="ignore"):
+        ub = pb[:, 0] / pb[:, 2] * K.fx + K.cx
+        vb = pb[:, 1] / pb[:, 2] * K.fy + K.cy
+    through = (np.nan_to_num(vb) > 110.05) & (np.nan_to_num(vb) < 110.95) & (np.nan_to_num(ub) > 86) \
+        & (np.nan_to_num(ub) < 114)
+    meshes = {name: range_to_mesh(zn, K, RangeMeshConfig()) for name, zn in zs.items()}
+    return meshes, poses, z, through.reshape(z.shape), strip
+
+
+def test_free_space_falls_back_to_a_sparse_fit_of_the_other_view() -> None:
+    """Where the other view's samples are too few for its ICP quadric, the robust fit from fewer
+    neighbours is its surface: a front spike seen only through the side view's strip is flagged
+    with the fallback and not without, and no good sample there is."""
+    meshes, poses, z, through, strip = two_views_with_a_strip()
+    side = prepare_icp_view(meshes["right45"], RegistrationConfig())
+    assert side.quadric is not None
+    assert not np.isfinite(side.quadric[..., 0][strip]).any()  # no ICP quadric anywhere on the strip
+    q, fallback = target_quadrics(side, 7)
+    assert q is not None and np.isfinite(q[..., 0][strip]).all() and fallback[strip].all()
+    # the fallback fits lie on the sphere (their constant term is the sample's fitted depth)
+    assert np.abs(q[..., 0][strip] - z[strip]).max() < 0.3
+    keep = np.isfinite(side.quadric[..., 0])
+    assert np.array_equal(q[keep], side.quadric[keep])
+    # spikes on the front samples seen through the strip
+    assert through.sum() >= 20
+    spikes = through.copy()
+    spikes[np.nonzero(through)[0][::2], np.nonzero(through)[1][::2]] = False  # every other one stays good
+    zf = meshes["front"].points[..., 2].copy()
+    zf[spikes] -= 2.0
+    meshes["front"] = range_to_mesh(zf, K, RangeMeshConfig())
+    cfg = FreeSpaceConfig(edges_only=False)
+    with_fb = free_space_violations(meshes, poses, K, cfg)["front"]
+    without = free_space_violations(meshes, poses, K, FreeSpaceConfig(edges_only=False, fallback_support=0))["front"]
+    assert not without[through].any()
+    assert with_fb[spikes].mean() >= 0.9
+    assert not with_fb[through & ~spikes].any()
