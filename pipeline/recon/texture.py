@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 
-from pipeline.geometry import Intrinsics, apply, invert, project_points
+from pipeline.geometry import Intrinsics, apply, invert, project_points, vertex_normals
 from pipeline.recon.merge import SphereGrid, rasterize_on_grid, to_sphere
 from pipeline.render import Renderer
 
@@ -190,6 +190,30 @@ def nearest_known(known: NDArray[np.bool_]) -> NDArray[np.int64]:
     return order[lab.ravel()]
 
 
+def smooth_normals(vertices: F64, faces: NDArray[np.int64], uv: F64, tri: NDArray[np.int32],
+                   inside: NDArray[np.bool_]) -> F64:
+    """Unit normals (H, W, 3) at the texel centres on their triangles ``tri``: the vertex normals
+    interpolated with the texel's barycentric coordinates in the atlas (zero off the mesh). Smooth
+    across edges, so blending weights and de-lighting have no facets, and a sliver whose own
+    orientation is off still takes its neighbours' normal."""
+    h, w = tri.shape
+    vn = vertex_normals(vertices, faces)
+    ii, jj = np.nonzero(inside)
+    t = faces[tri[ii, jj]]
+    px = np.stack([uv[:, 0] * w, (1.0 - uv[:, 1]) * h], axis=1)  # texel-pixel coordinates
+    a, b, c = px[t[:, 0]], px[t[:, 1]], px[t[:, 2]]
+    x, y = jj + 0.5 - a[:, 0], ii + 0.5 - a[:, 1]
+    bx, by, cx, cy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1], c[:, 0] - a[:, 0], c[:, 1] - a[:, 1]
+    den = bx * cy - by * cx
+    den = np.where(np.abs(den) > 1e-12, den, 1e-12)
+    wb = np.clip((x * cy - y * cx) / den, 0.0, 1.0)
+    wc = np.clip((bx * y - by * x) / den, 0.0, 1.0 - wb)
+    n = (1.0 - wb - wc)[:, None] * vn[t[:, 0]] + wb[:, None] * vn[t[:, 1]] + wc[:, None] * vn[t[:, 2]]
+    out = np.zeros((h, w, 3))
+    out[inside] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return out
+
+
 def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, views: list[ViewImage],
                   K_range: Intrinsics, config: TextureConfig) -> TextureResult:
     """Stage 7. vertices/faces: final mesh, model frame; views: RGB images with their final poses."""
@@ -212,7 +236,7 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
     area = 0.5 * np.linalg.norm(cross, axis=1)
     fn = cross / np.maximum(2.0 * area, 1e-12)[:, None]
-    N = np.where(inside[..., None], fn[np.maximum(tri, 0)], 0.0)
+    N = smooth_normals(vertices, faces, uv, tri, inside)
     # conservative sampling of the triangles that hold no texel centre: each is read through the
     # texel nearest its UV centroid. Inside the chart that texel lies on a neighbour at most ~0.7
     # texel away and is sampled anyway; off the chart (at the border) it is sampled at the

@@ -171,7 +171,9 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
     - psnr_albedo_db: the model rendered unlit vs the true head rendered unlit with its albedo;
     - psnr_lit_db: the model rendered with the capture lighting vs the simulator's noise-free image.
     One gain per channel is fitted first (the texture's absolute exposure is the reference view's,
-    which carries that capture's exposure jitter)."""
+    which carries that capture's exposure jitter). Then the triangles no view saw, which the stage
+    inpainted: count and area over the mesh and in the face region, and how many of them a camera
+    does see on the true surface (at the closest true point; the stage's own depth test)."""
     m = result.model
     gt = ground_truth_rgb(truth, session_root)
     tcfg = ReconConfig().texture
@@ -179,12 +181,17 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
     uv_gl = np.stack([m.uv[:, 0], 1.0 - m.uv[:, 1]], axis=1)
     uv_true = truth.uv
     out: dict[str, Any] = {}
+    # the inpainted triangles on the true geometry: closest true-surface point of each centroid
+    inp_idx = np.flatnonzero(result.texture.inpainted)
+    q_true, n_true = closest_true(truth, head_frame(result, truth, m.vertices[m.faces[inp_idx]].mean(axis=1)))
+    seen_true = np.zeros(len(inp_idx), dtype=bool)
     ren = Renderer(400, 400)
     try:
         for vid, vt in truth.views.items():
             name = vid.rsplit("-", 1)[0]
             K = vt.K_range.rgb()
             T_s_m = invert(result.registration.T_final[name])
+            seen_true |= seen_on_truth(ren, truth, vt.T_scanner_from_head, K, q_true, n_true)
             ours = ren.render(m.vertices, m.faces, K, T_cam_from_mesh=T_s_m, uv=uv_gl, texture=m.texture,
                               outputs=("color", "tri_id"))
             ours_lit = ren.render(m.vertices, m.faces, K, T_cam_from_mesh=T_s_m, uv=uv_gl, texture=m.texture,
@@ -213,7 +220,41 @@ def texture_psnr(result: ReconResult, truth: SessionTruth, session_root: Path) -
                                          m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]), axis=1)
     out["face_triangles_inpainted"] = int(inp.sum())
     out["face_inpainted_area_mm2"] = float(area[inp].sum())
+    # of those, how many some camera sees on the true surface (data that exists but was not used)
+    out["inpainted_seen_on_truth"] = int(seen_true.sum())
+    out["face_inpainted_seen_on_truth"] = int((seen_true & face_tri[inp_idx]).sum())
     return out
+
+
+def closest_true(truth: SessionTruth, points_head: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest true-surface points (N, 3, head frame) and their triangles' unit normals."""
+    if len(points_head) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    q, _, t = MeshDistance(truth.vertices_head, truth.faces).closest(points_head)
+    v, f = truth.vertices_head, truth.faces
+    n = np.cross(v[f[t, 1]] - v[f[t, 0]], v[f[t, 2]] - v[f[t, 0]])
+    return q, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def seen_on_truth(ren: Renderer, truth: SessionTruth, T_scanner_from_head: np.ndarray, K: Any, q: np.ndarray,
+                  n: np.ndarray) -> np.ndarray:
+    """Whether a camera sees true-surface points q (N, 3, head frame, normals n): facing it, in the
+    image, and hidden by no nearer true surface (the texture stage's own depth test)."""
+    from pipeline.geometry import project_points
+    from pipeline.recon.texture import occluded
+
+    if len(q) == 0:
+        return np.zeros(0, dtype=bool)
+    rr = ren.render(truth.vertices_head, truth.faces, K, T_cam_from_mesh=T_scanner_from_head,
+                    normals=np.zeros_like(truth.vertices_head), outputs=("depth",))
+    assert rr.depth_mm is not None
+    ps = apply(T_scanner_from_head, q)
+    uv = np.rint(project_points(ps, K)).astype(int)
+    h, w = rr.depth_mm.shape
+    inimg = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
+    zmap = rr.depth_mm[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)].astype(np.float64)
+    cosv = -np.sum((n @ T_scanner_from_head[:3, :3].T) * ps / np.linalg.norm(ps, axis=1, keepdims=True), axis=1)
+    return np.asarray(inimg & (cosv > 0) & ~occluded(zmap, ps[:, 2], cosv, K.fx, ReconConfig().texture.depth_tol_mm))
 
 
 def landmark_bound(truth: SessionTruth, noise_mm: float = 1.0, trials: int = 500) -> dict[str, dict[str, float]]:
@@ -647,6 +688,8 @@ def main() -> None:
         "inpainted_area_mm2_max": worst(["texture", "inpainted_area_mm2"]),
         "face_inpainted_triangles_max": worst(["texture", "face_triangles_inpainted"]),
         "face_inpainted_area_mm2_max": worst(["texture", "face_inpainted_area_mm2"]),
+        "inpainted_seen_on_truth_max": worst(["texture", "inpainted_seen_on_truth"]),
+        "face_inpainted_seen_on_truth_max": worst(["texture", "face_inpainted_seen_on_truth"]),
         "landmarks_missing_max": float(max(s[k]["clicked"] - s[k]["in_landmarks_json"] for s in subs
                                            for k in ("landmarks_1px_clicks", "landmarks_exact_clicks"))),
         "landmark_error_1px_median_mm_max": worst(["landmarks_1px_clicks", "median_mm"]),
