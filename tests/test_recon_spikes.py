@@ -1,17 +1,19 @@
-"""Spike tests on analytic surfaces: the crease line away from edges, and the free-space test's
-fallback surface where the other view has too few samples for its ICP quadric."""
+"""Spike tests on analytic surfaces: the crease line away from edges, the registered image's
+reflectance edges as the place where spikes can be, and the free-space test's fallback surface
+where the other view has too few samples for its ICP quadric."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import pytest
 
 from pipeline.geometry import apply, homogeneous, rot_y
 from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, target_quadrics
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.register import RegistrationConfig, prepare_icp_view
-from pipeline.recon.spikes import SpikeConfig, edge_samples, remove_spikes
+from pipeline.recon.spikes import SpikeConfig, edge_samples, reflectance_contrast, remove_spikes
 from tests.test_recon_stages import K, sphere_depth
 
 
@@ -103,3 +105,46 @@ def test_free_space_falls_back_to_a_sparse_fit_of_the_other_view() -> None:
     assert not without[through].any()
     assert with_fb[spikes].mean() >= 0.9
     assert not with_fb[through & ~spikes].any()
+
+
+def test_reflectance_contrast_is_relative_and_registered() -> None:
+    """The red channel's edge strength per range pixel, relative to the view's red level: zero on
+    uniform skin, the same at half the exposure, and on the range pixels beside an edge."""
+    valid = np.ones((200, 200), dtype=bool)
+    rgb = np.full((400, 400, 3), 160, dtype=np.uint8)
+    assert not reflectance_contrast(rgb, valid).any()
+    rgb[:, 300:, 0] = 40  # red drops from range column 150 on (the median red stays 160)
+    c = reflectance_contrast(rgb, valid)
+    assert np.allclose(c[1:-1, 149:151], 120 / 160) and not c[1:-1, :148].any() and not c[1:-1, 152:].any()
+    half = (rgb // 2).astype(np.uint8)
+    assert np.allclose(reflectance_contrast(half, valid), c, atol=0.01)
+    with pytest.raises(ValueError, match="registered"):
+        reflectance_contrast(rgb[:399], valid)
+
+
+def test_marginal_verdicts_need_the_median_where_the_image_has_no_edge() -> None:
+    """Spikes come at reflectance edges. Where the registered image has none, a sample only just
+    in front of its 5×5 surface (good samples on a fine one-pixel ridge, noise) is a spike only if
+    it is also in front of its 3×3 median: fewer false alarms, the same spikes found; beside an
+    edge in the image the verdict stays as without the image."""
+    z = sphere_depth()
+    rng = np.random.default_rng(1)
+    zn = z + rng.normal(0, 0.1, z.shape)
+    ridge = np.zeros(z.shape, dtype=bool)
+    ridge[70:130, 100] = True
+    zn[ridge] -= 0.5
+    spikes = (rng.random(z.shape) < 0.01) & np.isfinite(z)
+    spikes[:, 95:106] = False
+    zn[spikes] -= rng.uniform(1.0, 4.0, spikes.sum())
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    blind = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig())
+    flat = np.full((400, 400, 3), 150, dtype=np.uint8)
+    seen = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), flat)
+    assert np.array_equal((seen.removed | seen.excluded)[spikes], (blind.removed | blind.excluded)[spikes])
+    assert ((seen.removed | seen.excluded) & spikes).sum() >= 0.98 * spikes.sum()
+    assert seen.removed[~spikes].sum() < blind.removed[~spikes].sum()
+    assert not (seen.removed & ~blind.removed).any()
+    edge = flat.copy()
+    edge[:, 200:, 0] = 40  # a reflectance edge along the ridge
+    at_edge = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), edge)
+    assert np.array_equal(at_edge.removed[ridge], blind.removed[ridge])

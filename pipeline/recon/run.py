@@ -211,7 +211,8 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
             f"rangemesh_{v.name}", cfg.range_mesh, {"range": v.range_sha, "calibration": cal_hash},
             lambda: range_to_mesh(v.range_mm, K, cfg.range_mesh)))
         sr, k2, _ = timed("spikes", lambda rm=rm, k1=k1, v=v: cache.run(
-            f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1}, lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes)))
+            f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1, "rgb": v.rgb_sha},
+            lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb)))
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
         spike_excluded[v.name] = sr.excluded

@@ -24,6 +24,11 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   at depth and reflectance edges) a small margin flags; elsewhere, where fine relief puts good
   samples half a millimetre off a grid line, only a large one does.
 
+- the registered RGB image says where the spikes can be: at reflectance edges (lip border, brows,
+  nostrils, the silhouette against the background). A sample with no such edge in the image
+  (``reflectance_contrast``) whose 5×5 verdict is marginal is a spike only when it is also in front
+  of its 3×3 median: over seven simulated subjects that kept every spike and 116 fewer good samples.
+
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
 """
@@ -61,7 +66,10 @@ class SpikeConfig:
     margin on the other samples (0.75 mm there flags fine relief; this one flagged 2 spikes for 4 good
     samples over seven simulated subjects); untrusted_factor: a sample whose fit
     disagrees with its 3×3 median (an extrapolation past a silhouette) is a spike only when in front
-    of the fit by more than this many thresholds, or also in front of the median.
+    of the fit by more than this many thresholds, or also in front of the median; quiet_contrast,
+    quiet_factor, quiet_median_mm: a sample whose RGB contrast (`reflectance_contrast`) is below
+    ``quiet_contrast`` and that is in front of its fit by at most ``quiet_factor`` thresholds is a
+    spike only when also in front of its 3×3 median by more than ``quiet_median_mm``.
     """
 
     radius_px: int = 2
@@ -78,6 +86,9 @@ class SpikeConfig:
     crease_curvature_mm: float = 0.5
     crease_interior_mm: float = 1.5
     untrusted_factor: float = 1.5
+    quiet_contrast: float = 0.2
+    quiet_factor: float = 1.5
+    quiet_median_mm: float = 0.5
 
 
 @dataclass
@@ -221,11 +232,34 @@ def crease_prediction(z: F64) -> tuple[F64, F64]:
     return best_p, best_k
 
 
-def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig) -> SpikeResult:
+def reflectance_contrast(rgb: NDArray[np.uint8], valid: BoolGrid) -> F64:
+    """(H, W) reflectance-edge strength at each range pixel from the registered RGB image.
+
+    rgb: (2H, 2W, 3) in RGB order, registered to the range grid (RGB pixels 2u, 2u + 1 cover range
+    pixel u, docs/frames.md); valid: the range samples present. The red channel (skin's albedo
+    edges are strongest there) is averaged over each range pixel's 2×2 RGB pixels; the result is
+    the magnitude of its central-difference gradient over two range pixels, divided by the median
+    red of the present samples, so that exposure and skin tone do not matter (0 on uniform skin,
+    about 1 where the image goes from skin to black). Zero on the image border.
+    """
+    h, w = valid.shape
+    if rgb.shape[:2] != (2 * h, 2 * w):
+        raise ValueError(f"RGB image {rgb.shape[:2]} is not registered 2:1 to the {h}×{w} range grid")
+    red = rgb[..., 0].astype(np.float64).reshape(h, 2, w, 2).mean(axis=(1, 3))
+    g = np.zeros((h, w))
+    g[1:-1, 1:-1] = np.hypot(red[1:-1, 2:] - red[1:-1, :-2], red[2:, 1:-1] - red[:-2, 1:-1])
+    level = float(np.median(red[valid])) if valid.any() else 0.0
+    return g / max(level, 1.0)
+
+
+def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig,
+                  rgb: NDArray[np.uint8] | None = None) -> SpikeResult:
     """Stage 2. Returns the corrected mesh and which samples were removed as spikes.
 
-    Samples in no triangle of the input mesh (silhouettes, islands of one) are not judged: they
-    are not surface and stay out of the output mesh (``excluded``).
+    rgb: the view's registered RGB image (400×400×3), if at hand: where it shows no reflectance
+    edge, a marginal verdict needs the 3×3 median's agreement. Samples in no triangle of the input
+    mesh (silhouettes, islands of one) are not judged: they are not surface and stay out of the
+    output mesh (``excluded``).
     """
     pts = mesh.points
     z = pts[..., 2]
@@ -268,6 +302,11 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     # an untrusted fit's verdict needs a margin, or the 3×3 median's agreement (a fit extrapolated
     # past a silhouette is off by about its threshold)
     weak = flagged & ~refill & ~crease & (fit.pred - z <= config.untrusted_factor * thr) & ~(med - z > 0.0)
+    if rgb is not None:
+        # no reflectance edge in the image, where spikes are rare: a marginal verdict needs the median
+        quiet = reflectance_contrast(rgb, valid) < config.quiet_contrast
+        weak |= (flagged & ~crease & quiet & (fit.pred - z <= config.quiet_factor * thr)
+                 & ~(med - z > config.quiet_median_mm))
     flagged &= ~weak
     refill &= ~weak
     lonely |= flagged & ~refill
