@@ -148,3 +148,26 @@ def test_marginal_verdicts_need_the_median_where_the_image_has_no_edge() -> None
     edge[:, 200:, 0] = 40  # a reflectance edge along the ridge
     at_edge = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), edge)
     assert np.array_equal(at_edge.removed[ridge], blind.removed[ridge])
+
+
+def test_weaker_verdicts_count_at_an_image_edge_beside_a_depth_edge() -> None:
+    """Beside a depth edge that is also a reflectance edge (a fifth of such samples are spikes), a
+    sample in front of its 5×5 surface by less than one threshold is a spike when its 3×3 median and
+    its straightest grid line agree; with no edge in the image it is not, and no good sample is."""
+    z = sphere_depth()
+    rng = np.random.default_rng(2)
+    zn = z + rng.normal(0, 0.01, z.shape)
+    zn[80:100, 80:120] = np.nan  # a hole (a nostril, the mouth)
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[100, 84:117:4] = True  # on its lower border
+    zn[spikes] -= 0.34  # 0.85 of the 0.4 mm threshold
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    flat = np.full((400, 400, 3), 150, dtype=np.uint8)
+    dark = flat.copy()
+    dark[160:200, 160:240] = 30  # the hole is dark in the image
+    blind = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig())
+    plain = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), flat)
+    seen = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), dark)
+    assert not blind.removed[spikes].any() and not plain.removed[spikes].any()
+    assert seen.removed[spikes].all()
+    assert not (seen.removed & ~blind.removed & ~spikes).any()

@@ -28,6 +28,8 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   nostrils, the silhouette against the background). A sample with no such edge in the image
   (``reflectance_contrast``) whose 5×5 verdict is marginal is a spike only when it is also in front
   of its 3×3 median: over seven simulated subjects that kept every spike and 116 fewer good samples.
+  Conversely, at an image edge beside a depth edge, where a fifth of the samples are spikes, a
+  weaker 5×5 verdict counts when the 3×3 median and the straightest grid line agree with it.
 
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
@@ -69,7 +71,11 @@ class SpikeConfig:
     of the fit by more than this many thresholds, or also in front of the median; quiet_contrast,
     quiet_factor, quiet_median_mm: a sample whose RGB contrast (`reflectance_contrast`) is below
     ``quiet_contrast`` and that is in front of its fit by at most ``quiet_factor`` thresholds is a
-    spike only when also in front of its 3×3 median by more than ``quiet_median_mm``.
+    spike only when also in front of its 3×3 median by more than ``quiet_median_mm``;
+    edge_contrast, agreed_factor, agreed_line_mm: an edge sample whose RGB contrast is above
+    ``edge_contrast`` is a spike already when in front of its fit by ``agreed_factor`` thresholds,
+    provided it is also in front of its 3×3 median and of its straightest grid line by more than
+    that line's curvature term less ``agreed_line_mm``.
     """
 
     radius_px: int = 2
@@ -89,6 +95,9 @@ class SpikeConfig:
     quiet_contrast: float = 0.2
     quiet_factor: float = 1.5
     quiet_median_mm: float = 0.5
+    edge_contrast: float = 0.4
+    agreed_factor: float = 0.65
+    agreed_line_mm: float = 0.1
 
 
 @dataclass
@@ -288,7 +297,8 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     # or ridge, the straightest grid line through the sample can (with a small margin only next to an
     # edge: elsewhere that margin flags fine relief and finds almost no spike)
     line, curv = crease_prediction(np.where(valid & ~flagged, z, np.nan))
-    margin = np.where(edge_samples(z, config.edge_jump_mm), config.crease_mm, config.crease_interior_mm)
+    edge = edge_samples(z, config.edge_jump_mm)
+    margin = np.where(edge, config.crease_mm, config.crease_interior_mm)
     crease = (in_mesh & ~flagged & (curv < config.crease_curvature_mm)
               & (line - z > np.maximum(margin, config.crease_k_sigma * sigma)))
     fit.pred = np.where(crease, line, fit.pred)
@@ -296,15 +306,23 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     # too few neighbours for a surface fit (hole borders, silhouettes): judged in front of the 3×3
     # median, and deleted rather than refilled
     med = _median3(np.where(valid & ~flagged, z, np.nan))
+    contrast = None if rgb is None else reflectance_contrast(rgb, valid)
+    if contrast is not None:
+        # at a reflectance edge beside a depth edge, where spikes are common, weaker evidence from
+        # the 5×5 fit is enough when the 3×3 median and the straightest grid line agree with it
+        agreed = (in_mesh & ~flagged & edge & fit_ok & (contrast > config.edge_contrast)
+                  & (fit.pred - z > config.agreed_factor * thr) & (med - z > 0.0)
+                  & (line - z > curv - config.agreed_line_mm))
+        flagged |= agreed
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
     # an untrusted fit's verdict needs a margin, or the 3×3 median's agreement (a fit extrapolated
     # past a silhouette is off by about its threshold)
     weak = flagged & ~refill & ~crease & (fit.pred - z <= config.untrusted_factor * thr) & ~(med - z > 0.0)
-    if rgb is not None:
+    if contrast is not None:
         # no reflectance edge in the image, where spikes are rare: a marginal verdict needs the median
-        quiet = reflectance_contrast(rgb, valid) < config.quiet_contrast
+        quiet = contrast < config.quiet_contrast
         weak |= (flagged & ~crease & quiet & (fit.pred - z <= config.quiet_factor * thr)
                  & ~(med - z > config.quiet_median_mm))
     flagged &= ~weak
