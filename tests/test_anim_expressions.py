@@ -118,8 +118,9 @@ def test_mirrored_activations_give_mirrored_motion() -> None:
     a = run_to_equilibrium(face, act, 0.3, max_steps=400, speed_mm_s=0.05)
     b = run_to_equilibrium(face, act_m, 0.3, max_steps=400, speed_mm_s=0.05)
     nv = face.skin.nv
-    wm = np.empty(nv, dtype=np.int64)
+    wm = np.empty(face.lip_cut.n_uncut, dtype=np.int64)
     wm[face.skin.weld] = face.skin.weld[mirror]          # welded vertex -> welded mirror vertex
+    wm = face.lip_cut.carry_map(wm)                      # ... and a lip-slit copy -> the mirror's copy
     da = a.x[:nv] - face.skin.rest[:nv]
     db = b.x[:nv] - face.skin.rest[:nv]
     # mirror across the face's sagittal plane (face x axis)

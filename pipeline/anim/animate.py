@@ -157,8 +157,9 @@ def prepare_simulation(model: FaceModel, sim_elements: int | None = SIM_ELEMENTS
     face = build_face(sim_v, sim_f, dict(zip(names, snapped, strict=True)), config)
     t2 = time.perf_counter()
     epi, sf = face.skin.rest[: face.skin.nv], face.skin.surface_faces
-    render = bind(model.vertices, epi, sf)
-    lm = bind(np.array([model.landmarks[k] for k in face.landmark_names]).reshape(-1, 3), epi, sf)
+    render = bind(model.vertices, epi, sf, point_side=face.point_sides(model.vertices), face_side=face.slit_side)
+    lm_in = np.array([model.landmarks[k] for k in face.landmark_names]).reshape(-1, 3)
+    lm = bind(lm_in, epi, sf, point_side=face.point_sides(lm_in), face_side=face.slit_side)
     snap = float(np.linalg.norm(snapped - pts, axis=1).max()) if len(pts) else 0.0
     return Simulation(face, render, lm, snap, t1 - t0, t2 - t1, time.perf_counter() - t2)
 

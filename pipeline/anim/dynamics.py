@@ -85,9 +85,10 @@ def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Which prismatic elements (2, M) are valid at rest, and which of those the solver guards.
 
     Valid: every corner tetrahedron's scaled Jacobian 6V/(|u||v||w|) (1 for orthogonal edges, shape
-    only, no volume scale) is above CORNER_QUALITY. Guarded: valid tissue not cut by the lip line,
-    the border elements touching a prescribed node included. The few invalid ones are corners the
-    fold repair tilted nearly flat (a barrier there would be as stiff as 1/V0)."""
+    only, no volume scale) is above CORNER_QUALITY. Guarded: all valid tissue, the border elements
+    touching a prescribed node included (the lip line is cut topologically, so no element joins the
+    lips). The few invalid ones are corners the fold repair tilted nearly flat (a barrier there would
+    be as stiff as 1/V0)."""
     s = face.skin
     m = len(s.surface_faces)
     c = corner_tets(s.surface_faces, s.nv).reshape(-1, 4)
@@ -95,8 +96,7 @@ def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     edges = np.prod([np.linalg.norm(x[c[:, k]] - x[c[:, 0]], axis=1) for k in (1, 2, 3)], axis=0)
     quality = 6.0 * tet_volumes(x, c) / np.maximum(edges, 1e-12)
     valid = (quality.reshape(2, 6, m) > CORNER_QUALITY).all(1)
-    cut = (face.tet_scale != 1.0).reshape(2, 6, m).any(1)
-    return valid, valid & ~cut
+    return valid, valid
 
 
 def inverted_elements(face: Face, x: F64) -> NDArray[np.bool_]:
@@ -131,7 +131,7 @@ class Springs:
         self.G = sp.csr_matrix((np.r_[np.ones(m), -np.ones(m)], (rows, np.r_[e[:, 0], e[:, 1]])),
                                shape=(m, self.n))
         self.d = s.rest_len
-        self.k0 = face.k0
+        self.k0 = s.k0
         self.a2 = 2.0 * s.a
         self.tn = face.attach_node
         self.tk = face.attach_k
@@ -145,7 +145,7 @@ class Springs:
         self.rest = s.rest
         self.V0 = V0[keep]
         # each prism is split twice (mirror symmetry), so each tetrahedron carries half the term
-        self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0) * face.tet_scale[keep]
+        self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0)
         # corner tetrahedra of the guarded tissue elements: no accepted trial makes one non-positive
         corners = corner_tets(s.surface_faces, s.nv)
         guard = np.broadcast_to(guarded_elements(face)[1][:, None, :], corners.shape[:3])

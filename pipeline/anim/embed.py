@@ -9,6 +9,10 @@ it crosses coarse edges. Whatever Newton leaves unsolved (non-convergence on tig
 residual vector in the triangle's own frame, so at zero displacement the embedding reproduces every
 point exactly. The deformed point is q'(u, v) + s m'(u, v) + R' r.
 
+A cut mesh (the lip slit, pipeline.anim.lipcut) has two coincident borders; a point is bound only to
+triangles of its own side of the cut (``point_side`` / ``face_side``), so the upper lip's points follow
+the upper lip and the lower lip's the lower one.
+
 Exactness: points on the surface (s = 0) follow any affine motion of the simulation mesh exactly
 (barycentric coordinates are affine invariant); points off the surface follow rigid motions exactly,
 and under non-rigid motion their offset is carried along the deformed normal with its length kept.
@@ -74,19 +78,36 @@ def _solve_normal_field(p: F64, a: F64, b: F64, c: F64, na: F64, nb: F64, nc: F6
     return np.stack([u, v], 1), s, r
 
 
-def bind(points: F64, vertices: F64, faces: I64, *, candidates: int = CANDIDATES) -> Embedding:
+def _candidates(centroids: F64, p: F64, k: int, point_side: NDArray[np.int8] | None,
+                face_side: NDArray[np.int8] | None) -> I64:
+    """(N, k) nearest triangles by centroid, each point's among those not on the other side of a cut."""
+    if point_side is None or face_side is None:
+        _, cand = cKDTree(centroids).query(p, k=k)
+        return np.asarray(cand, dtype=np.int64).reshape(len(p), k)
+    out = np.empty((len(p), k), dtype=np.int64)
+    for side in np.unique(point_side):
+        sel = point_side == side
+        allowed = np.nonzero(face_side * side >= 0)[0]
+        _, c = cKDTree(centroids[allowed]).query(p[sel], k=k)
+        out[sel] = allowed[np.asarray(c, dtype=np.int64).reshape(-1, k)]
+    return out
+
+
+def bind(points: F64, vertices: F64, faces: I64, *, candidates: int = CANDIDATES,
+         point_side: NDArray[np.int8] | None = None, face_side: NDArray[np.int8] | None = None) -> Embedding:
     """Bind points (N, 3) mm to the triangle mesh (vertices (V, 3) mm, faces (M, 3)).
 
     For each point the nearest ``candidates`` triangles (by centroid) are tried; the one whose
     normal-field solution lies inside it with the smallest |offset| wins, else the one whose solution
-    is least outside (an extrapolation just past the edge)."""
+    is least outside (an extrapolation just past the edge). With ``point_side`` (N,) and ``face_side``
+    (M,) (+1 / -1 the two sides of a cut, 0 either) a point is bound only to triangles whose side is
+    0 or its own."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     vn = vertex_normals(v, f)
     k = min(candidates, len(f))
-    _, cand = cKDTree(v[f].mean(axis=1)).query(p, k=k)
-    cand = np.asarray(cand, dtype=np.int64).reshape(len(p), k)
+    cand = _candidates(v[f].mean(axis=1), p, k, point_side, face_side)
     best_score = np.full(len(p), np.inf)
     tri = np.zeros(len(p), dtype=np.int64)
     uv = np.zeros((len(p), 2))

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.anim.face_frame import FaceFrame
+from pipeline.anim.lipcut import LipCut, cut_chain, lip_chain, side_of_slit
 from pipeline.anim.muscles import MuscleField, build_muscles
 from pipeline.anim.skin import (
     Skin,
@@ -29,6 +30,8 @@ from pipeline.anim.tissue_depth import depth_points, interpolate_depth
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 BOOL = NDArray[np.bool_]
+I8 = NDArray[np.int8]
+LIP_BAND_MM = 15.0      # how far above and below the lip slit the lips' jaw blending reaches
 
 
 @dataclass(frozen=True)
@@ -43,9 +46,8 @@ class FaceConfig:
     mobile_support_kpa_per_mm: float = 0.2   # normal support under the lids (the lips rest on the teeth)
     attach_gap_mm: float = 6.0          # hypodermal nodes within this of bone are tethered
     volume_factor: float = 3.0          # κ / E per slab: bulk-like term of a nearly incompressible tissue
-    slit_factor: float = 1e-4           # stiffness left on springs across the lip line (mouth can open)
     nasal_kpa_per_mm: float = 1.0       # tether of the nasal base to the nasal spine / piriform rim
-    lower_lip_kpa_per_mm: float = 0.5   # tether of the lower lip to the mandible (mucosa, frenulum)
+    lip_kpa_per_mm: float = 0.5         # tether of the lips to the maxilla / mandible (mucosa, frenula)
     nasal_base_mm: float = 13.0         # radius of the nasal base around the subnasale (alar bases: 0.8×)
 
 
@@ -64,13 +66,19 @@ class Face:
     attach_kn: F64           # (A,) normal tether stiffness, mN/mm
     attach_normal: F64       # (A, 3) outward normal at rest
     over_bone: BOOL          # (A,) held to the skull (else sliding on deep tissue)
-    k0: F64                  # (S,) spring stiffness after the lip slit (mN)
-    tet_scale: F64           # (T,) volume-term factor (slit_factor across the lip line, else 1)
+    lip_cut: LipCut          # the welded input cut along the lip line (skin vertices = lip_cut.vertices)
+    slit_side: I8            # (M,) surface triangle on the upper lip +1, the lower lip -1, elsewhere 0
     landmark_names: tuple[str, ...]
     landmark_tri: I64        # (L,) triangle of ``skin.surface_faces``
     landmark_bary: F64       # (L, 3)
     volume_kpa: F64          # (3,) κ of the slab whose inner node layer is the index (1 cutis, 2 subcutis)
     skull_shrink: F64        # per-bone factor each ellipsoid was shrunk by to lie under the tissue
+
+    def point_sides(self, points: F64) -> I8:
+        """Side of the lip slit (+1 above, -1 below, 0 elsewhere) of model-frame points (N, 3) mm, by
+        the rule that sorted the simulation vertices (:func:`pipeline.anim.lipcut.side_of_slit`)."""
+        line = self.frame.to_local(self.skin.rest[self.lip_cut.chain])[:, :2]
+        return side_of_slit(self.frame.to_local(np.asarray(points).reshape(-1, 3)), line, LIP_BAND_MM)
 
     def inverted(self, x: F64) -> int:
         """Inverted tissue elements at ``x``, border elements included: the solver's definition and
@@ -124,20 +132,12 @@ class Face:
         return t, n / np.linalg.norm(n, axis=1)[:, None]
 
 
-def _lip_side(local: F64, lm_local: dict[str, F64]) -> tuple[BOOL, BOOL]:
-    """(in mouth width, above the lip line) per face-local point; the line runs corner–stomion–corner."""
-    rc, lc = lm_local["right_mouth_corner"], lm_local["left_mouth_corner"]
-    st = 0.5 * (lm_local["upper_lip_mid"] + lm_local["lower_lip_mid"])
-    x = local[:, 0]
-    y_line = np.where(x < st[0], rc[1] + (x - rc[0]) / (st[0] - rc[0]) * (st[1] - rc[1]),
-                      st[1] + (x - st[0]) / (lc[0] - st[0]) * (lc[1] - st[1]))
-    inside = (x > rc[0] + 1.0) & (x < lc[0] - 1.0) & (np.abs(local[:, 1] - y_line) < 15.0)
-    return inside, local[:, 1] > y_line
-
-
 def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
                config: FaceConfig | None = None) -> Face:
-    """Build the physically based face from a surface mesh (model mm) and its landmarks."""
+    """Build the physically based face from a surface mesh (model mm) and its landmarks.
+
+    The welded mesh is cut along the lip line first (pipeline.anim.lipcut), so the skin's vertices
+    are the welded input's followed by the lower copies of the slit's interior vertices."""
     cfg = config or FaceConfig()
     lm = {k: np.asarray(v, dtype=np.float64) for k, v in landmarks.items()}
     frame = FaceFrame.from_landmarks(lm)
@@ -146,21 +146,37 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wv, weld = weld_vertices(vertices)
     wf = weld[np.asarray(faces, dtype=np.int64)]
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
-    n_w = smooth_normals(vertex_normals(wv, wf)[0], unique_edges(wf)[0])
+    edges_w, border_e = unique_edges(wf)
+    n_w = smooth_normals(vertex_normals(wv, wf)[0], edges_w)
     table = interpolate_depth(wv, pts, deps)
     shrink = skull.fit_under(wv - n_w * table[:, None])
     bone = skull.bone_depth(wv, n_w, max_mm=float(table.max()) + cfg.attach_gap_mm)
     depth = np.minimum(table, np.where(np.isfinite(bone), bone - 0.5, np.inf))
 
-    def depth_fn(v: F64, n: F64) -> F64:
-        return depth
-
-    skin = build_skin(wv, wf, depth_fn, cfg.skin)
-    shrink = shrink * skull.fit_under(skin.rest)        # no rest node inside the bone
-    skin.weld = weld
-    nv = skin.nv
-    local = frame.to_local(wv)
+    # Lip line: the mesh is cut topologically (the copies below the slit keep their source's depth and
+    # bone distance), so no tissue joins the lips and the mouth opens.
     lm_local = {k: frame.to_local(p) for k, p in lm.items()}
+    border_w = np.zeros(len(wv), dtype=bool)
+    border_w[edges_w[border_e].ravel()] = True
+    stomion = 0.5 * (lm_local["upper_lip_mid"] + lm_local["lower_lip_mid"])
+    chain = lip_chain(frame.to_local(wv), wf, lm_local["right_mouth_corner"], stomion,
+                      lm_local["left_mouth_corner"], border_w)
+    cut = cut_chain(wv, wf, chain)
+    src = cut.source
+    bone = bone[src]
+
+    def depth_fn(v: F64, n: F64) -> F64:
+        return depth[src]
+
+    skin = build_skin(cut.vertices, cut.faces, depth_fn, cfg.skin, merge=False)
+    shrink = shrink * skull.fit_under(skin.rest)        # no rest node inside the bone
+    skin.weld = weld                                    # input vertex -> vertex (the upper copy on the slit)
+    nv = skin.nv
+    # the slit is a cut, not the mesh border: its vertices (corners included) move freely
+    slit_v = cut.is_copy.copy()
+    slit_v[chain] = True
+    skin.boundary = skin.boundary & ~slit_v
+    local = frame.to_local(skin.rest[:nv])
 
     # Mobile zones: lips and lids.
     mouth_c = 0.25 * (lm_local["right_mouth_corner"] + lm_local["left_mouth_corner"]
@@ -178,7 +194,9 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
 
     # Jaw weight: 1 below the lip line, blending to 0 over 15 mm above it (quantised to 1/8 so the
     # rotation is evaluated once per level), only in front of the condyles; the corners follow halfway.
-    in_w, above_line = _lip_side(local, lm_local)
+    lip = side_of_slit(local, local[chain, :2], LIP_BAND_MM)
+    lip[chain[1:-1]], lip[cut.is_copy] = 1, -1
+    in_w, above_line = lip != 0, lip > 0
     stomion_y = 0.5 * (lm_local["upper_lip_mid"][1] + lm_local["lower_lip_mid"][1])
     corner_y = 0.5 * (lm_local["right_mouth_corner"][1] + lm_local["left_mouth_corner"][1])
     line_y = np.where(in_w, stomion_y, corner_y)
@@ -197,11 +215,13 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     fixed_v = skin.boundary.copy()
     kinematic = np.tile(fixed_v, 3)
 
-    # Every free hypodermal node is tethered: held to bone where bone is near (and the lips, between
-    # the corners, to the maxilla and the mandible through the orbicularis and the labial mucosa and
-    # frenula, so the mouth opens with the jaw), sliding on deep tissue elsewhere, always supported
-    # along the normal.
-    held = (over_bone & ~mobile) | (in_mouth & (w_v > 0))
+    # Every free hypodermal node is tethered: held to bone where bone is near, the lips between the
+    # corners firmly (lip_kpa) to the maxilla and the mandible through the labial mucosa and frenula
+    # (the lower lip's anchors turn with the jaw, so the mouth opens; the upper lip, free at the cut,
+    # is not lifted into the philtrum), sliding on deep tissue elsewhere, always supported along the
+    # normal.
+    lips = in_mouth & in_w
+    held = (over_bone & ~mobile) | (in_mouth & (w_v > 0)) | lips
     # The nasal base (columella, alar bases) sits on the septal and alar cartilages, which are fixed
     # to the anterior nasal spine and the piriform rim: held firmly, the upper lip hangs from it.
     r_nose = cfg.nasal_base_mm * frame.scale
@@ -212,40 +232,39 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     area = skin.vertex_area[tv]
     attach_k = np.where(held[tv], cfg.attach_kpa_per_mm, cfg.slide_kpa_per_mm) * area
     attach_k = np.where(nasal[tv], cfg.nasal_kpa_per_mm * area, attach_k)
-    lower_lip = (in_mouth & in_w & (w_v > 0))[tv]
-    attach_k = np.where(lower_lip, cfg.lower_lip_kpa_per_mm * area, attach_k)
+    attach_k = np.where(lips[tv], cfg.lip_kpa_per_mm * area, attach_k)
     held |= nasal
     attach_kn = np.where(in_lids[tv], cfg.mobile_support_kpa_per_mm, cfg.support_kpa_per_mm) * area
     attach_kn = np.maximum(attach_kn, attach_k)
     attach_node = tv + 2 * nv
 
-    # Lip line: springs joining the upper and the lower lip are nearly cut so the mouth can open.
-    above = above_line
-    vi, vj = skin.springs[:, 0] % nv, skin.springs[:, 1] % nv
-    across = in_w[vi] & in_w[vj] & (above[vi] != above[vj])
-    k0 = np.where(across, skin.k0 * cfg.slit_factor, skin.k0)
-    tv4 = skin.tets % nv
-    t_across = in_w[tv4].all(1) & (above[tv4].any(1) != above[tv4].all(1))
-    tet_scale = np.where(t_across, cfg.slit_factor, 1.0)
+    # Triangles by lip: those touching the slit by the cut's topology, the others near it by the
+    # side rule at their centroid (what the render mesh and the landmarks are bound by).
+    sf = skin.surface_faces
+    tri_side = np.where(cut.side != 0, cut.side, side_of_slit(local[sf].mean(1), local[chain, :2], LIP_BAND_MM))
 
-    muscles = build_muscles(lm, frame, wv, n_w, nv)
+    muscles = build_muscles(lm, frame, skin.rest[:nv], n_w[src], nv)
     names = tuple(sorted(lm))
-    tri, bary = surface_barycentric(wv, skin.surface_faces, np.array([lm[k] for k in names]))
+    q = np.array([lm[k] for k in names])
+    tri, bary = surface_barycentric(skin.rest[:nv], sf, q,
+                                    side_of_slit(frame.to_local(q), local[chain, :2], LIP_BAND_MM), tri_side)
     return Face(skin, skull, frame, muscles, kinematic, jaw_weight, attach_node, attach_k, attach_kn,
-                skin.normals[tv], held[tv], k0, tet_scale,
+                skin.normals[tv], held[tv], cut, tri_side.astype(np.int8),
                 names, tri, bary,
                 np.array([0.0, cfg.volume_factor * cfg.skin.e_cutis_kpa,
                           cfg.volume_factor * cfg.skin.e_subcutis_kpa]), shrink)
 
 
-def surface_barycentric(v: F64, f: I64, q: F64) -> tuple[I64, F64]:
-    """Triangle (L,) and barycentric coordinates (L, 3) of the surface point nearest each q (L, 3)."""
+def surface_barycentric(v: F64, f: I64, q: F64, q_side: I8, f_side: I8) -> tuple[I64, F64]:
+    """Triangle (L,) and barycentric coordinates (L, 3) of the surface point nearest each q (L, 3) mm,
+    on a triangle of the point's side of the lip slit (``q_side`` (L,), ``f_side`` (M,): +1 above,
+    -1 below, 0 either)."""
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     e0, e1 = b - a, c - a
     d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
     den = np.maximum(d00 * d11 - d01 * d01, 1e-12)
     tris, barys = [], []
-    for p in q:
+    for p, sp in zip(q, q_side, strict=True):
         r = p - a
         d20, d21 = (r * e0).sum(1), (r * e1).sum(1)
         w1 = (d11 * d20 - d01 * d21) / den
@@ -253,7 +272,7 @@ def surface_barycentric(v: F64, f: I64, q: F64) -> tuple[I64, F64]:
         bc = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0.0, 1.0)
         bc /= bc.sum(1, keepdims=True)
         pts = bc[:, :1] * a + bc[:, 1:2] * b + bc[:, 2:] * c
-        k = int(np.argmin(((pts - p) ** 2).sum(1)))
+        k = int(np.argmin(np.where(sp * f_side < 0, np.inf, ((pts - p) ** 2).sum(1))))
         tris.append(k)
         barys.append(bc[k])
     return np.array(tris, dtype=np.int64), np.array(barys)

@@ -235,7 +235,8 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
 
     ``depth_fn(welded_vertices, outward_normals) -> depth (nv,) mm`` gives the soft-tissue depth.
     ``merge`` welds coincident vertices (UV seams); without it vertices that coincide stay apart
-    (the two sides of a cut).
+    (the two sides of a cut) but are traced inward along one normal, that of the surface joined
+    there, so a cut changes the tissue's connectivity and nothing else.
     """
     if merge:
         v, weld = weld_vertices(vertices)
@@ -248,7 +249,12 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
     nv = len(v)
     n, varea = vertex_normals(v, f)
     edges, border = unique_edges(f)
-    n = smooth_normals(n, edges)
+    if merge:
+        n = smooth_normals(n, edges)
+    else:
+        jv, join = weld_vertices(v)
+        jf = join[f]
+        n = smooth_normals(vertex_normals(jv, jf)[0], unique_edges(jf)[0])[join]
     boundary = np.zeros(nv, dtype=bool)
     boundary[edges[border].ravel()] = True
     depth = np.asarray(depth_fn(v, n), dtype=np.float64)
