@@ -27,7 +27,8 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
 - the registered RGB image says where the spikes can be: at reflectance edges (lip border, brows,
   nostrils, the silhouette against the background). A sample with no such edge in the image
   (``reflectance_contrast``) whose 5×5 verdict is marginal is a spike only when it is also in front
-  of its 3×3 median: over seven simulated subjects that kept every spike and 116 fewer good samples.
+  of its 3×3 median (over seven simulated subjects 116 fewer good samples and no spike lost; over
+  seven others 115 fewer and one lost).
   Conversely, at an image edge beside a depth edge, where a fifth of the samples are spikes, a
   weaker 5×5 verdict counts when the 3×3 median and the straightest grid line agree with it.
 
