@@ -103,3 +103,35 @@ def test_every_triangle_a_view_sees_gets_its_colour_and_the_rest_is_inpainted() 
     # the fill is harmonic: no colour beyond those of the seen texels it grows from
     lo, hi = px[~tr.inpainted].min(axis=0), px[~tr.inpainted].max(axis=0)
     assert np.all((px[tr.inpainted] >= lo) & (px[tr.inpainted] <= hi))
+
+
+def test_texel_normals_are_smooth_across_triangle_edges() -> None:
+    from pipeline.recon.merge import rasterize_on_grid
+    from pipeline.recon.texture import atlas_uv, smooth_normals
+
+    step = 0.03  # coarse triangles (2.7 mm) on a sphere of 90 mm: facets of up to 1.2°
+    rad = np.full((30, 40), 90.0)
+    g = SphereGrid(np.zeros(3), -0.6, 0.45, step, rad, np.ones_like(rad), np.zeros(rad.shape, dtype=bool))
+    v, f, _ = grid_mesh(g)
+    f = f.astype(np.int64)
+    size = (120, 160)
+    uv, phi0, psi0, tstep = atlas_uv(v, g, size)
+    ren = Renderer(size[1], size[0])
+    try:
+        _, _, tri = rasterize_on_grid(ren, v, f, np.zeros(len(v)), g.centre, phi0, psi0, tstep, 150.0)
+    finally:
+        ren.release()
+    inside = tri >= 0
+    n = smooth_normals(v, f, uv, tri, inside)
+    # the true normal at a texel is radial: texel direction from the sphere's centre
+    Phi = phi0 + tstep * np.arange(size[1])[None, :]
+    Psi = psi0 - tstep * np.arange(size[0])[:, None]
+    d = np.stack(np.broadcast_arrays(np.cos(Psi) * np.sin(Phi), np.sin(Psi), np.cos(Psi) * np.cos(Phi)), -1)
+    ang = np.degrees(np.arccos(np.clip(np.sum(n * d, -1)[inside], -1.0, 1.0)))
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    ang_face = np.degrees(np.arccos(np.clip(np.sum(fn[tri[inside]] * d[inside], -1), -1.0, 1.0)))
+    assert inside.sum() > 10000
+    # facets of 0.7° (median) gone; what remains is at the border, where vertex normals are one-sided
+    assert np.median(ang) < 0.05 and np.percentile(ang, 90) < 0.3
+    assert np.median(ang_face) > 0.5
