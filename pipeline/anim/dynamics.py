@@ -45,7 +45,7 @@ from pipeline.anim import kernels
 from pipeline.anim.errors import AnimationError
 from pipeline.anim.face import Face
 from pipeline.anim.muscles import MUSCLES
-from pipeline.anim.skin import tet_volumes
+from pipeline.anim.skin import CORNER_QUALITY, corner_quality, corner_tets, tet_volumes
 from pipeline.anim.skull import JAW_MAX_DEG
 
 F64 = NDArray[np.float64]
@@ -56,7 +56,6 @@ JAW_SPEED_DEG_S = 120.0      # fastest jaw rotation (full AU27 opening in 0.1 s)
 CONTACT_MN_PER_MM = 200.0    # skull contact penalty per node (the projection afterwards is the guarantee)
 CONTACT_RADIUS = 1.5         # nodes within this normalised bone radius are contact candidates
 DEGENERATE_FRACTION = 0.05   # volume-term tetrahedra below this fraction of the median rest volume are slivers
-CORNER_QUALITY = 0.02        # guarded elements: every corner's scaled Jacobian 6V/(|u||v||w|) at rest above this
 BARRIER_RATIO = 0.1          # the inversion barrier acts on corners compressed below this fraction of rest
 CORNER_STEP_FLOOR = 0.5      # one iteration may shrink a guarded corner's volume to no less than this fraction
 CARRY_ROUNDS = 64            # projection passes that make room for a prescribed move that would invert
@@ -67,35 +66,16 @@ CARRY_RATIO = 0.3            # ... back to this fraction of rest volume (above t
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
 
 
-def corner_tets(faces: NDArray[np.int64], nv: int) -> NDArray[np.int64]:
-    """Corner tetrahedra (2, 6, M, 4) of the prismatic elements of triangles ``faces`` (M, 3) whose
-    vertices are numbered on ``nv`` per layer: slab 0 spans epidermis→dermis, slab 1 dermis→hypodermis;
-    corners 0–2 at the inner nodes a, b, c, 3–5 at the outer A, B, C. Each is ordered so that its
-    volume is positive for a prism whose outer triangle is counter-clockwise seen from outside."""
-    out = np.empty((2, 6, len(faces), 4), dtype=np.int64)
-    for s in range(2):
-        a, b, c = (faces[:, k] + (s + 1) * nv for k in range(3))
-        A, B, C = (faces[:, k] + s * nv for k in range(3))
-        for k, t in enumerate(((a, b, c, A), (b, c, a, B), (c, a, b, C), (A, C, B, a), (B, A, C, b), (C, B, A, c))):
-            out[s, k] = np.stack(t, 1)
-    return out
-
-
 def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Which prismatic elements (2, M) are valid at rest, and which of those the solver guards.
 
-    Valid: every corner tetrahedron's scaled Jacobian 6V/(|u||v||w|) (1 for orthogonal edges, shape
-    only, no volume scale) is above CORNER_QUALITY. Guarded: all valid tissue, the border elements
-    touching a prescribed node included (the lip line is cut topologically, so no element joins the
-    lips). The few invalid ones are corners the fold repair tilted nearly flat (a barrier there would
-    be as stiff as 1/V0)."""
-    s = face.skin
-    m = len(s.surface_faces)
-    c = corner_tets(s.surface_faces, s.nv).reshape(-1, 4)
-    x = s.rest
-    edges = np.prod([np.linalg.norm(x[c[:, k]] - x[c[:, 0]], axis=1) for k in (1, 2, 3)], axis=0)
-    quality = 6.0 * tet_volumes(x, c) / np.maximum(edges, 1e-12)
-    valid = (quality.reshape(2, 6, m) > CORNER_QUALITY).all(1)
+    Valid: every corner's relative quality (:func:`pipeline.anim.skin.corner_quality`, its scaled
+    Jacobian 6V/(|u||v||w|) over that of the right prism on the same epidermal triangle) is above
+    CORNER_QUALITY. The fold repair lifts every corner above it and build_skin refuses a mesh where
+    it cannot, except on a fold of the scanned surface itself (:func:`pipeline.anim.skin.surface_folds`,
+    none on the seed 1–3 reconstructions), so the two differ only there. Guarded: all valid tissue, the
+    border elements touching a prescribed node included (the lip line is cut topologically)."""
+    valid = np.asarray((corner_quality(face.skin.rest, face.skin.surface_faces) > CORNER_QUALITY).all(1))
     return valid, valid
 
 

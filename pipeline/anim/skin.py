@@ -16,7 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as sla
 from numpy.typing import NDArray
+from scipy.optimize import linprog
 
 from pipeline.anim.errors import AnimationError
 
@@ -32,6 +34,14 @@ NORMAL_SMOOTHING = 8        # neighbour-averaging passes of the tracing normals
 MIN_DEPTH_MM = 1.0          # thinnest tissue kept where the surface curves tightly
 REPAIR_PASSES = 30          # fold repair passes (smoothing, thinning, tilting the tracing direction)
 REPAIR_SMOOTH_PASSES = 3    # passes a folded vertex is smoothed before it is thinned
+CORNER_QUALITY = 0.05       # floor of every corner's relative quality at rest (corner_quality; the guard's)
+REPAIR_TARGET = 0.1         # the quality repair lifts corners to this (a margin above the floor)
+QUALITY_PASSES = 40         # local passes of the quality repair (_lift_corners) ...
+QUALITY_STALL = 5           # ... ended after this many passes without fewer poor triangles
+SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint repair moves (_solve_corners)
+SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
+SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
+VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
 
 
 @dataclass(frozen=True)
@@ -199,16 +209,297 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         ds = np.linalg.norm(off[smooth], axis=1)
         off[smooth] *= (np.maximum(ds, MIN_DEPTH_MM) / np.maximum(ds, 1e-9))[:, None]
         late = verts[hits[verts] > REPAIR_SMOOTH_PASSES]
-        thin = late[d[late] > MIN_DEPTH_MM]
+        # "at the floor" with a relative tolerance: the floor's rescaling leaves |off| within an ulp
+        # of MIN_DEPTH_MM, and an exact test sent mirror-image vertices down different branches
+        at_floor = d[late] <= MIN_DEPTH_MM * (1.0 + 1e-9)
+        thin = late[~at_floor]
         off[thin] *= (np.maximum(0.5 * d[thin], MIN_DEPTH_MM) / d[thin])[:, None]
-        tilt = late[d[late] <= MIN_DEPTH_MM]
+        tilt = late[at_floor]
         pull = np.zeros_like(off)
         for c in range(3):
             np.add.at(pull, f[bad, c], -fn[bad])
         u = off[tilt] / d[tilt, None] + pull[tilt] / np.linalg.norm(pull[tilt], axis=1)[:, None]
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
-    d = np.linalg.norm(off, axis=1)
-    return off / d[:, None], d, hits > 0
+    # then every corner above the floor, never deeper than before the repair
+    depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
+    lifted = _lift_corners(v, f, W, off, depth_max, -vertex_normals(v, f)[0], cutis_mm)
+    D, H = _inner_nodes(v, lifted, cutis_mm)
+    q = _prism_quality(v[f], D[f], H[f], _triangle_sines(v[f])).min(axis=(1, 2))
+    if (q <= 1.5 * CORNER_QUALITY).any():
+        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET)
+    changed = (hits > 0) | (np.linalg.norm(lifted - off, axis=1) > 1e-9)
+    d = np.linalg.norm(lifted, axis=1)
+    return lifted / d[:, None], d, changed
+
+
+def corner_tets(faces: I64, nv: int) -> I64:
+    """Corner tetrahedra (2, 6, M, 4) of the prismatic elements of triangles ``faces`` (M, 3) whose
+    vertices are numbered on ``nv`` per layer: slab 0 spans epidermis→dermis, slab 1 dermis→hypodermis;
+    corners 0–2 at the inner nodes a, b, c, 3–5 at the outer A, B, C. Each is ordered so that its
+    volume is positive for a prism whose outer triangle is counter-clockwise seen from outside."""
+    out = np.empty((2, 6, len(faces), 4), dtype=np.int64)
+    for s in range(2):
+        a, b, c = (faces[:, k] + (s + 1) * nv for k in range(3))
+        A, B, C = (faces[:, k] + s * nv for k in range(3))
+        for k, t in enumerate(((a, b, c, A), (b, c, a, B), (c, a, b, C), (A, C, B, a), (B, A, C, b), (C, B, A, c))):
+            out[s, k] = np.stack(t, 1)
+    return out
+
+
+def _triangle_sines(p: F64) -> F64:
+    """Sines (..., 3) of the angles at the three corners of triangles p (..., 3, 3)."""
+    out = np.empty(p.shape[:-1])
+    for k in range(3):
+        u, w = p[..., (k + 1) % 3, :] - p[..., k, :], p[..., (k + 2) % 3, :] - p[..., k, :]
+        lens = np.linalg.norm(u, axis=-1) * np.linalg.norm(w, axis=-1)
+        out[..., k] = np.linalg.norm(np.cross(u, w), axis=-1) / lens
+    return out
+
+
+def _scaled_jacobians(x: F64, c: I64) -> tuple[F64, F64]:
+    """Scaled Jacobians 6V/(|u||v||w|) (T,) of tetrahedra ``c`` (T, 4) at nodes x and their gradients
+    (T, 4, 3) with respect to the four nodes (1/mm)."""
+    p0 = x[c[:, 0]]
+    u, s, w = (x[c[:, k]] - p0 for k in (1, 2, 3))
+    lu, ls, lw = (np.linalg.norm(e, axis=1) for e in (u, s, w))
+    L = lu * ls * lw
+    us = np.cross(u, s)
+    q = np.einsum("ij,ij->i", us, w) / L
+    gu = np.cross(s, w) / L[:, None] - (q / lu**2)[:, None] * u
+    gs = np.cross(w, u) / L[:, None] - (q / ls**2)[:, None] * s
+    gw = us / L[:, None] - (q / lw**2)[:, None] * w
+    return q, np.stack([-(gu + gs + gw), gu, gs, gw], 1)
+
+
+def _prism_quality(E: F64, D: F64, H: F64, sines: F64) -> F64:
+    """Relative corner quality (..., 2, 6) of prisms with epidermal, dermal and hypodermal triangles
+    E, D, H (..., 3, 3) mm, in :func:`corner_tets` order: each corner's scaled Jacobian divided by the
+    sine ``sines`` (..., 3) of the epidermal triangle's angle at that vertex (1 for a right prism)."""
+    out = np.empty(E.shape[:-2] + (2, 6))
+    for s, (O, In) in enumerate(((E, D), (D, H))):
+        for k in range(3):
+            i, j = (k + 1) % 3, (k + 2) % 3
+            for kk, (p0, p1, p2, p3) in ((k, (In[..., k, :], In[..., i, :], In[..., j, :], O[..., k, :])),
+                                         (3 + k, (O[..., k, :], O[..., j, :], O[..., i, :], In[..., k, :]))):
+                u, v, w = p1 - p0, p2 - p0, p3 - p0
+                vol = np.einsum("...i,...i->...", np.cross(u, v), w)
+                lens = np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1) * np.linalg.norm(w, axis=-1)
+                out[..., s, kk] = vol / (lens * sines[..., k])
+    return out
+
+
+def corner_quality(rest: F64, f: I64) -> F64:
+    """Relative corner quality (2, 6, M) of the prismatic elements at nodes ``rest`` (3 nv, 3) mm:
+    each corner tetrahedron's scaled Jacobian 6V/(|u||v||w|) divided by that of the right prism on the
+    same epidermal triangle (the sine of its angle at that vertex). 1 is a right prism, ≤ 0 inverted;
+    shape only, so a thin layer or a narrow scanned triangle is not penalised for what it is."""
+    nv = len(rest) // 3
+    E = rest[f]
+    return np.moveaxis(_prism_quality(E, rest[f + nv], rest[f + 2 * nv], _triangle_sines(E)), 0, -1)
+
+
+def _inner_nodes(v: F64, off: F64, cutis_mm: float) -> tuple[F64, F64]:
+    """Dermal and hypodermal nodes (..., 3) mm of vertices v at inward offsets ``off`` (as :func:`_layers`)."""
+    d = np.linalg.norm(off, axis=-1)
+    return v + off * (np.minimum(cutis_mm, 0.4 * d) / d)[..., None], v + off
+
+
+def _incidence(f: I64, nv: int) -> tuple[I64, I64, I64]:
+    """Vertex → triangle incidence sorted by vertex: start (nv + 1,) into triangle (3M,) and the
+    vertex's position in it (3M,)."""
+    tri = np.repeat(np.arange(len(f)), 3)
+    pos = np.tile(np.arange(3), len(f))
+    order = np.argsort(f.ravel(), kind="stable")
+    return np.searchsorted(f.ravel()[order], np.arange(nv + 1)), tri[order], pos[order]
+
+
+def _rows(start: I64, verts: I64) -> tuple[I64, I64]:
+    """Incidence rows of ``verts`` and, per row, the index into ``verts`` it belongs to."""
+    cnt = start[verts + 1] - start[verts]
+    owner = np.repeat(np.arange(len(verts)), cnt)
+    return start[verts][owner] + np.arange(len(owner)) - np.repeat(np.cumsum(cnt) - cnt, cnt), owner
+
+
+def _visible_directions(u0: F64, inward_fn: F64, tri: I64, owner: I64, iterations: int = 40) -> F64:
+    """Per vertex (V, 3), from u0, the unit direction that maximises the smallest dot product with the
+    inward normals of its triangles (subgradient ascent): the direction an epidermal corner needs."""
+    N = inward_fn[tri]
+    x = u0.copy()
+    for it in range(iterations):
+        dots = np.einsum("ij,ij->i", N, x[owner])
+        low = np.full(len(x), np.inf)
+        np.minimum.at(low, owner, dots)
+        # the near-worst normals weighted smoothly, not the exact worst one: at the optimum several
+        # tie, and a hard choice would send mirror-image vertices different ways
+        w = np.exp((low[owner] - dots) / VISIBLE_SOFTNESS)
+        worst = np.zeros_like(x)
+        np.add.at(worst, owner, w[:, None] * N)
+        x = x + (0.5 / (1 + it)) * worst / np.linalg.norm(worst, axis=1)[:, None]
+        x /= np.linalg.norm(x, axis=1)[:, None]
+    return x
+
+
+def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
+    """Triangles (M,) at a vertex where the epidermis itself folds over (a decimated flap): no inward
+    direction u there has u·n > CORNER_QUALITY for all its triangles' inward normals n, so no inner
+    layer can give their epidermal corners the floor's quality. Decided by a linear programme per
+    vertex (max t with N u ≥ t, u in the unit box, whose optimum bounds the unit-vector one from
+    above), so a vertex is called folded only when it is."""
+    fin = -np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fin /= np.maximum(np.linalg.norm(fin, axis=1), 1e-12)[:, None]
+    start, tri, _ = _incidence(f, len(v))
+    n_in = -vertex_normals(v, f)[0]
+    folded = np.zeros(len(v), dtype=bool)
+    for i in range(len(v)):
+        N = fin[tri[start[i]:start[i + 1]]]
+        if (N @ n_in[i]).min() > CORNER_QUALITY:
+            continue                                    # the vertex normal itself will do
+        lp = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.c_[-N, np.ones(len(N))], b_ub=np.zeros(len(N)),
+                     bounds=[(-1.0, 1.0)] * 3 + [(None, 1.0)])
+        folded[i] = lp.status == 0 and -lp.fun <= CORNER_QUALITY
+    out: NDArray[np.bool_] = folded[f].any(1)
+    return out
+
+
+def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, normal_in: F64,
+                  cutis_mm: float) -> F64:
+    """Greedy local pass of the quality repair: each vertex of a triangle whose worst corner is below
+    REPAIR_TARGET takes, among candidate offsets (directions: its own, the unsmoothed inward normal, its
+    neighbours' mean, the best visible one, and halfway blends; depths: its own, its neighbours' mean,
+    0.7 and 0.5 of it, MIN_DEPTH_MM; never deeper than ``depth_max``), the one whose incident
+    triangles' worst corner is best (ties: the smallest move), if that beats its current offset. All
+    vertices move at once (Jacobi), so the result does not depend on the vertex order."""
+    nv = len(v)
+    sines = _triangle_sines(v[f])
+    deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
+    start, tri, pos = _incidence(f, nv)
+    fin = -np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fin /= np.maximum(np.linalg.norm(fin, axis=1), 1e-12)[:, None]
+    best_bad = len(f) + 1
+    stall = 0
+    for _ in range(QUALITY_PASSES):
+        D, H = _inner_nodes(v, off, cutis_mm)
+        bad = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET
+        n_bad = int(bad.sum())
+        stall = 0 if n_bad < best_bad else stall + 1
+        best_bad = min(best_bad, n_bad)
+        if n_bad == 0 or stall >= QUALITY_STALL:
+            break
+        verts = np.unique(f[bad])
+        rows, owner = _rows(start, verts)
+        d = np.linalg.norm(off, axis=1)
+        lap = (W @ off) / deg[:, None]
+        dl = np.linalg.norm(lap, axis=1)
+        own, lap_u = off[verts] / d[verts, None], lap[verts] / dl[verts, None]
+        seen = _visible_directions(normal_in[verts], fin, tri[rows], owner)
+        dirs = [own, normal_in[verts], lap_u, seen]
+        dirs += [0.5 * (own + x) for x in dirs[1:]] + [0.5 * (normal_in[verts] + lap_u)]
+        dmax = depth_max[verts]
+        depths = [np.clip(x, MIN_DEPTH_MM, dmax) for x in
+                  (d[verts], ((W @ d) / deg)[verts], 0.7 * d[verts], 0.5 * d[verts], np.full(len(verts), MIN_DEPTH_MM))]
+        cands = [x / np.linalg.norm(x, axis=1)[:, None] * y[:, None] for x in dirs for y in depths]
+        cands.append(lap_u * np.clip(dl[verts], MIN_DEPTH_MM, dmax)[:, None])
+        C = np.stack(cands, 1)                                          # (V, K, 3), candidate 0 = current
+        t = tri[rows]
+        Of = np.repeat(off[f[t]][:, None], C.shape[1], 1)               # (R, K, 3, 3)
+        Of[np.arange(len(rows)), :, pos[rows]] = C[owner]
+        Ev = np.broadcast_to(v[f[t]][:, None], Of.shape)
+        Dv, Hv = _inner_nodes(Ev, Of, cutis_mm)
+        q = _prism_quality(Ev, Dv, Hv, sines[t][:, None]).min(axis=(2, 3))   # (R, K)
+        score = np.full(C.shape[:2], np.inf)
+        np.minimum.at(score, owner, q)
+        # the best score, then the smallest move, each compared with a tolerance so that mirror-image
+        # vertices (equal up to round-off) choose alike
+        s = np.minimum(score, REPAIR_TARGET)
+        top = s >= s.max(1, keepdims=True) - 1e-9
+        move = np.where(top, np.round(np.linalg.norm(C - C[:, :1], axis=2), 6), np.inf)
+        pick = move.argmin(1)
+        better = s[np.arange(len(verts)), pick] > s[:, 0] + 1e-6
+        off = off.copy()
+        off[verts[better]] = C[better, pick[better]]
+    return off
+
+
+def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_]) -> F64:
+    """Joint quality repair where the local pass stalls (a corner one vertex cannot fix alone): damped
+    Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within SOLVE_RINGS rings of the
+    ``bad`` triangles. Residuals: every corner of their triangles below REPAIR_TARGET,
+    (REPAIR_TARGET − q)/REPAIR_TARGET; the move from the start, √SOLVE_REGULARISATION·Δ; the depth
+    above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). Stops when every corner is 1.5× above
+    the floor."""
+    nv = len(v)
+    mov = np.zeros(nv, dtype=bool)
+    mov[f[bad]] = True
+    for _ in range(SOLVE_RINGS):
+        mov[f[mov[f].any(1)]] = True
+    el = mov[f].any(1)
+    cs = corner_tets(f, nv)[:, :, el].reshape(-1, 4)
+    sn = np.broadcast_to(_triangle_sines(v[f[el]]).T[None, [0, 1, 2, 0, 1, 2]], (2, 6, int(el.sum()))).reshape(-1)
+    idx = np.nonzero(mov)[0]
+    col = np.full(nv, -1)
+    col[idx] = np.arange(len(idx))
+    k, nc = len(idx), len(cs)
+    reg = np.sqrt(SOLVE_REGULARISATION)
+    start = off[idx].copy()
+
+    def residual(o: F64, jac: bool) -> tuple[F64, F64, sp.csr_matrix | None]:
+        D, H = _inner_nodes(v, o, cutis_mm)
+        q, g = _scaled_jacobians(np.concatenate([v, D, H]), cs)
+        q = q / sn
+        d = np.linalg.norm(o[idx], axis=1)
+        r = np.concatenate([np.maximum(REPAIR_TARGET - q, 0.0) / REPAIR_TARGET, reg * (o[idx] - start).ravel(),
+                            10.0 * np.maximum(d - depth_max[idx], 0.0), 10.0 * np.maximum(MIN_DEPTH_MM - d, 0.0)])
+        if not jac:
+            return r, q, None
+        act = q < REPAIR_TARGET
+        g = g * (-act.astype(np.float64) / (sn * REPAIR_TARGET))[:, None, None]
+        dv = np.linalg.norm(o, axis=1)
+        oh = o / dv[:, None]
+        R, Cl, V = [np.arange(3 * k) + nc], [np.arange(3 * k)], [np.full(3 * k, reg)]
+        for j in range(4):
+            node = cs[:, j]
+            layer, vert = node // nv, node % nv
+            gj = g[:, j]
+            # a dermal node sits at min(cutis, 0.4 d) along the offset: its chain rule
+            thin = 0.4 * dv[vert] < cutis_mm
+            tang = gj - np.einsum("ij,ij->i", gj, oh[vert])[:, None] * oh[vert]
+            gd = np.where(thin[:, None], 0.4 * gj, (cutis_mm / dv[vert])[:, None] * tang)
+            gm = np.where((layer == 2)[:, None], gj, gd)
+            rr = np.nonzero((layer > 0) & (col[vert] >= 0) & act)[0]
+            for a in range(3):
+                R.append(rr)
+                Cl.append(3 * col[vert[rr]] + a)
+                V.append(gm[rr, a])
+        over, under = d > depth_max[idx], d < MIN_DEPTH_MM
+        for a in range(3):
+            R += [nc + 3 * k + np.arange(k), nc + 4 * k + np.arange(k)]
+            Cl += [3 * np.arange(k) + a] * 2
+            V += [10.0 * over * oh[idx, a], -10.0 * under * oh[idx, a]]
+        J = sp.csr_matrix((np.concatenate(V), (np.concatenate(R), np.concatenate(Cl))), shape=(nc + 5 * k, 3 * k))
+        return r, q, J
+
+    o = off.copy()
+    r, q, J = residual(o, True)
+    mu = 1e-3
+    for _ in range(SOLVE_ITERATIONS):
+        if q.min() >= 1.5 * CORNER_QUALITY or J is None:
+            break
+        JtJ = (J.T @ J).tocsc()
+        grad = J.T @ r
+        dg = np.maximum(JtJ.diagonal(), 1e-6)
+        for _ in range(10):
+            trial = o.copy()
+            trial[idx] += sla.spsolve(JtJ + sp.diags(mu * dg), -grad).reshape(-1, 3)
+            r_trial = residual(trial, False)[0]
+            if float(r_trial @ r_trial) < float(r @ r):
+                mu = max(mu / 3.0, 1e-9)
+                break
+            mu *= 4.0
+        else:
+            break                                     # no decrease: as good as it gets
+        o = trial
+        r, q, J = residual(o, True)
+    return o
 
 
 def tet_volumes(x: F64, tets: I64) -> F64:
@@ -268,6 +559,11 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
         raise AnimationError(f"{int((rest_sign <= 0).sum())} of {len(tets)} tissue elements are inverted at "
                              "rest; the mesh normals are inconsistent (faces must be counter-clockwise "
                              "from outside)")
+    poor = (corner_quality(rest, f) <= CORNER_QUALITY).any(axis=(0, 1))
+    if poor.any() and (poor := poor & ~surface_folds(v, f)).any():
+        raise AnimationError(f"{int(poor.sum())} of {len(f)} tissue elements keep a corner flatter than "
+                             f"{CORNER_QUALITY} of a right prism after the fold repair; the simulation mesh "
+                             "is too rough there (use more simulation triangles or smooth the surface)")
     cutis = np.minimum(params.cutis_mm, 0.4 * depth)
 
     # Springs and their stiffness (van Gelder 1998: k = E·V/|e|², here k0 = k·d = E·V/d).
