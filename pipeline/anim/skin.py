@@ -357,7 +357,7 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
         lp = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.c_[-N, np.ones(len(N))], b_ub=np.zeros(len(N)),
                      bounds=[(-1.0, 1.0)] * 3 + [(None, 1.0)])
         folded[i] = lp.status == 0 and -lp.fun <= CORNER_QUALITY
-    out: NDArray[np.bool_] = folded[f].any(1)
+    out: NDArray[np.bool_] = np.asarray(folded[f].any(1))
     return out
 
 
