@@ -153,7 +153,7 @@ def test_on_a_real_reconstruction_all_tissue_is_whole_and_the_mouth_opens(tmp_pa
     assert not face.kinematic[:nv][cut.chain].any() and not face.kinematic[:nv][cut.is_copy].any()
     assert (face.slit_side[:m] != 0).sum() >= 2 * (len(cut.chain) - 1)
     act, jaw = controls_from_aus({26: 1.0})
-    res = run_to_equilibrium(face, act, jaw, max_steps=60)
+    res = run_to_equilibrium(face, act, jaw, max_steps=40)
     assert res.inverted == 0 and np.all(np.isfinite(res.x))
     d = (sim.landmark_positions(res.x) - sim.landmark_positions(s.rest)) @ face.frame.R()
     names = list(face.landmark_names)
