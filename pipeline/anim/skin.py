@@ -38,7 +38,8 @@ CORNER_QUALITY = 0.05       # floor of every corner's relative quality at rest (
 REPAIR_TARGET = 0.1         # the quality repair lifts corners to this (a margin above the floor)
 QUALITY_PASSES = 40         # local passes of the quality repair (_lift_corners) ...
 QUALITY_STALL = 5           # ... ended after this many passes without fewer poor triangles
-SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint repair moves (_solve_corners)
+SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint repair moves (_solve_corners) ...
+SOLVE_ROUNDS = 3            # ... in the first of these local-pass + joint-repair rounds, one ring more each round
 SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
 SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
 VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
@@ -222,11 +223,15 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
-    lifted = _lift_corners(v, f, W, off, depth_max, -vertex_normals(v, f)[0], cutis_mm)
-    D, H = _inner_nodes(v, lifted, cutis_mm)
-    q = _prism_quality(v[f], D[f], H[f], _triangle_sines(v[f])).min(axis=(1, 2))
-    if (q <= 1.5 * CORNER_QUALITY).any():
-        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET)
+    lifted = off
+    sines = _triangle_sines(v[f])
+    for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
+        lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm)
+        D, H = _inner_nodes(v, lifted, cutis_mm)
+        q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
+        if (q > 1.5 * CORNER_QUALITY).all():
+            break
+        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings)
     changed = (hits > 0) | (np.linalg.norm(lifted - off, axis=1) > 1e-9)
     d = np.linalg.norm(lifted, axis=1)
     return lifted / d[:, None], d, changed
@@ -420,9 +425,10 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
     return off
 
 
-def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_]) -> F64:
+def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_],
+                   rings: int) -> F64:
     """Joint quality repair where the local pass stalls (a corner one vertex cannot fix alone): damped
-    Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within SOLVE_RINGS rings of the
+    Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within ``rings`` rings of the
     ``bad`` triangles. Residuals: every corner of their triangles below REPAIR_TARGET,
     (REPAIR_TARGET − q)/REPAIR_TARGET; the move from the start, √SOLVE_REGULARISATION·Δ; the depth
     above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). Stops when every corner is 1.5× above
@@ -430,7 +436,7 @@ def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, ba
     nv = len(v)
     mov = np.zeros(nv, dtype=bool)
     mov[f[bad]] = True
-    for _ in range(SOLVE_RINGS):
+    for _ in range(rings):
         mov[f[mov[f].any(1)]] = True
     el = mov[f].any(1)
     cs = corner_tets(f, nv)[:, :, el].reshape(-1, 4)
