@@ -37,7 +37,7 @@ from simulator.sessions import write_simulated_session
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
-MAX_STEPS = 60
+MAX_STEPS = 45
 
 
 def _ridge(n: int = 21) -> tuple[F64, I64, I64]:
