@@ -223,15 +223,23 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
+    # (triangles on a fold of the epidermis itself cannot be lifted; where the joint repair, trying
+    # to lift them too, leaves a neighbour under the floor, it runs again without them)
     lifted = off
     sines = _triangle_sines(v[f])
-    for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
-        lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm)
-        D, H = _inner_nodes(v, lifted, cutis_mm)
-        q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
-        if (q > 1.5 * CORNER_QUALITY).all():
+    folds = surface_folds(v, f)
+    none = np.zeros(len(f), dtype=bool)
+    for skip in (none, folds) if folds.any() else (none,):
+        for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
+            lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm, none)
+            D, H = _inner_nodes(v, lifted, cutis_mm)
+            q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
+            done = bool((q[~folds] > 1.5 * CORNER_QUALITY).all())
+            if done:
+                break
+            lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, (q < REPAIR_TARGET) & ~skip, rings, skip)
+        if done:
             break
-        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings)
     changed = (hits > 0) | (np.linalg.norm(lifted - off, axis=1) > 1e-9)
     d = np.linalg.norm(lifted, axis=1)
     return lifted / d[:, None], d, changed
@@ -367,12 +375,13 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
 
 
 def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, normal_in: F64,
-                  cutis_mm: float) -> F64:
+                  cutis_mm: float, skip: NDArray[np.bool_]) -> F64:
     """Greedy local pass of the quality repair: each vertex of a triangle whose worst corner is below
     REPAIR_TARGET takes, among candidate offsets (directions: its own, the unsmoothed inward normal, its
     neighbours' mean, the best visible one, and halfway blends; depths: its own, its neighbours' mean,
     0.7 and 0.5 of it, MIN_DEPTH_MM; never deeper than ``depth_max``), the one whose incident
-    triangles' worst corner is best (ties: the smallest move), if that beats its current offset. All
+    triangles' worst corner is best (ties: the smallest move; triangles ``skip`` are neither lifted
+    nor scored), if that beats its current offset. All
     vertices move at once (Jacobi), so the result does not depend on the vertex order."""
     nv = len(v)
     sines = _triangle_sines(v[f])
@@ -384,7 +393,7 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
     stall = 0
     for _ in range(QUALITY_PASSES):
         D, H = _inner_nodes(v, off, cutis_mm)
-        bad = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET
+        bad = (_prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET) & ~skip
         n_bad = int(bad.sum())
         stall = 0 if n_bad < best_bad else stall + 1
         best_bad = min(best_bad, n_bad)
@@ -412,7 +421,7 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
         Dv, Hv = _inner_nodes(Ev, Of, cutis_mm)
         q = _prism_quality(Ev, Dv, Hv, sines[t][:, None]).min(axis=(2, 3))   # (R, K)
         score = np.full(C.shape[:2], np.inf)
-        np.minimum.at(score, owner, q)
+        np.minimum.at(score, owner, np.where(skip[t][:, None], np.inf, q))
         # the best score, then the smallest move, each compared with a tolerance so that mirror-image
         # vertices (equal up to round-off) choose alike
         s = np.minimum(score, REPAIR_TARGET)
@@ -426,19 +435,19 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
 
 
 def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_],
-                   rings: int) -> F64:
+                   rings: int, skip: NDArray[np.bool_]) -> F64:
     """Joint quality repair where the local pass stalls (a corner one vertex cannot fix alone): damped
     Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within ``rings`` rings of the
     ``bad`` triangles. Residuals: every corner of their triangles below REPAIR_TARGET,
     (REPAIR_TARGET − q)/REPAIR_TARGET; the move from the start, √SOLVE_REGULARISATION·Δ; the depth
     above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). Stops when every corner is 1.5× above
-    the floor."""
+    the floor. Triangles ``skip`` carry no residuals."""
     nv = len(v)
     mov = np.zeros(nv, dtype=bool)
     mov[f[bad]] = True
     for _ in range(rings):
         mov[f[mov[f].any(1)]] = True
-    el = mov[f].any(1)
+    el = mov[f].any(1) & ~skip
     cs = corner_tets(f, nv)[:, :, el].reshape(-1, 4)
     sn = np.broadcast_to(_triangle_sines(v[f[el]]).T[None, [0, 1, 2, 0, 1, 2]], (2, 6, int(el.sum()))).reshape(-1)
     idx = np.nonzero(mov)[0]
