@@ -19,6 +19,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from numpy.typing import NDArray
 from scipy.optimize import linprog
+from scipy.spatial import cKDTree
 
 from pipeline.anim.errors import AnimationError
 
@@ -42,6 +43,7 @@ SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint r
 SOLVE_ROUNDS = 3            # ... in the first of these local-pass + joint-repair rounds, one ring more each round
 SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
 SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
+FOLD_REACH_MM = 2.0         # tissue this near a fold of the epidermis itself counts as on it (surface_folds)
 VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
 
 
@@ -353,11 +355,13 @@ def _visible_directions(u0: F64, inward_fn: F64, tri: I64, owner: I64, iteration
 
 
 def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
-    """Triangles (M,) at a vertex where the epidermis itself folds over (a decimated flap): no inward
-    direction u there has u·n > CORNER_QUALITY for all its triangles' inward normals n, so no inner
-    layer can give their epidermal corners the floor's quality. Decided by a linear programme per
-    vertex (max t with N u ≥ t, u in the unit box, whose optimum bounds the unit-vector one from
-    above), so a vertex is called folded only when it is."""
+    """Triangles (M,) on or next to a fold of the epidermis itself (a decimated flap at a nostril
+    rim): a vertex where no inward direction u has u·n > CORNER_QUALITY for all its triangles' inward
+    normals n, so that no inner layer can give their epidermal corners the floor's quality, and every
+    triangle with a vertex within FOLD_REACH_MM of that fold's triangles (the tissue squeezed between
+    the fold's sides). Decided by a linear programme per vertex (max t with N u ≥ t, u in the unit
+    box; its optimum bounds the unit-vector one from above), so a vertex is called folded only when
+    it is."""
     fin = -np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     fin /= np.maximum(np.linalg.norm(fin, axis=1), 1e-12)[:, None]
     start, tri, _ = _incidence(f, len(v))
@@ -370,7 +374,11 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
         lp = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.c_[-N, np.ones(len(N))], b_ub=np.zeros(len(N)),
                      bounds=[(-1.0, 1.0)] * 3 + [(None, 1.0)])
         folded[i] = lp.status == 0 and -lp.fun <= CORNER_QUALITY
-    out: NDArray[np.bool_] = np.asarray(folded[f].any(1))
+    if not folded.any():
+        return np.zeros(len(f), dtype=bool)
+    fold_v = np.unique(f[folded[f].any(1)])
+    near = cKDTree(v[fold_v]).query(v, distance_upper_bound=FOLD_REACH_MM)[0] < FOLD_REACH_MM
+    out: NDArray[np.bool_] = np.asarray(near[f].any(1))
     return out
 
 
