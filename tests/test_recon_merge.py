@@ -107,3 +107,27 @@ def test_fill_leans_on_weak_measurements() -> None:
     assert err_soft < 0.3 * err_plain
     np.testing.assert_allclose(fair_fill(np.where(hole, np.nan, r), hole, 2, weak, np.zeros(r.shape))[hole],
                                plain[hole], atol=1e-6)
+
+
+def test_partly_measured_windows_fit_where_the_quadric_is_determined() -> None:
+    # next to a missing sample (a lip or lid rim, a view's border) the fit uses the samples it has
+    c = (1000.0, 0.3, -0.2, 0.02, -0.01, 0.015)
+    z = quadric_image(c)
+    z[5, 5] = np.nan
+    z[20, :] = np.nan  # a missing row: a 3×3 window beside it spans two rows, so dv² is undetermined
+    for sigma, radius in ((0.5, 1), (1.2, 2)):
+        coef, ok, res = fit_quadrics(z, sigma, radius, max_range_mm=50.0, min_fraction=0.6)
+        assert ok[4:7, 4:7].sum() == 8 and not ok[5, 5]  # every measured neighbour of the gap
+        np.testing.assert_allclose(coef[4, 4, 0], z[4, 4], atol=1e-6)
+        np.testing.assert_allclose(coef[4, 4, 3:], c[3:], atol=1e-6)
+        assert np.max(res[ok]) < 1e-3
+    _, ok, _ = fit_quadrics(z, 0.5, 1, max_range_mm=50.0, min_fraction=0.6)
+    assert not ok[19, 5:35].any() and not ok[21, 5:35].any() and ok[18, 5:35].all()
+    # evaluated from the fits it has, between pixels beside the gap, the quadric is exact
+    coef, ok = adaptive_quadrics(z, MergeConfig(fit_min_fraction=0.6))
+    u, v = np.array([4.3, 5.6, 5.5]), np.array([5.4, 4.2, 5.5])
+    zq, good = eval_quadrics(coef, ok, u, v, partial=True)
+    assert good.all()
+    np.testing.assert_allclose(zq, c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v,
+                               atol=1e-6)
+    assert not eval_quadrics(coef, ok, u, v)[1].all()  # all four fits needed without ``partial``

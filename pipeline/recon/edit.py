@@ -38,7 +38,11 @@ class EditConfig:
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
-    weak_data_weight: float = 3.0  # × summed confidence: how firmly a patch follows weak measurements
+    # × summed confidence: how firmly a patch follows weak measurements. Measured on subjects 1-7
+    # (docs/reconstruction.md): a firm hold (100, i.e. 10-25 per weak cell against the fairing's
+    # O(10) terms) beats a loose one (3): weak cells are 0.17-0.19 mm RMS from the truth, the
+    # thin plate far from the rim is not (it rounds off the chin-neck crease by up to 2.4 mm)
+    weak_data_weight: float = 100.0
     weak_border: bool = True  # also fair the weak cells at the outer border (needs weak_data_weight > 0)
 
 

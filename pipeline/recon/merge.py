@@ -57,6 +57,8 @@ class MergeConfig:
     smooth_lo: float = 1.5  # 5×5 fit used fully below this × the view's median 5×5 residual …
     smooth_hi: float = 2.5  # … and not above this (the 3×3 fit there)
     fit_max_range_mm: float = 16.0  # no fit over a window whose depths span more (a depth jump)
+    fit_min_fraction: float = 0.6  # a fit needs at least this fraction of its window measured
+    eval_partial: bool = True  # evaluate from the pixels that have a fit where not all four have one
     taper_cells: float = 2.0  # the correction fades in over this many cells from where it stops
     max_correction_mm: float = 1.0  # a quadric may move a cell's radius at most this far
     min_total_weight: float = 0.25  # cells with less summed confidence are left to the hole filling
@@ -138,14 +140,16 @@ def rasterize_on_grid(renderer: Renderer, vertices: F64, faces: NDArray[np.int64
 _MONOMIALS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))  # (p, q) of du^p dv^q
 
 
-def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float
+def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float, min_fraction: float = 1.0
                  ) -> tuple[F64, NDArray[np.bool_], F64]:
     """Weighted least-squares quadric z(du, dv) = c·(1, du, dv, du², du dv, dv²) of a depth image
     (H, W, mm, NaN missing) about every pixel, over its (2r+1)² window with Gaussian weights σ (px).
 
-    Returns coefficients (H, W, 6) (mm, px), where a fit exists (the whole window measured and
-    spanning ≤ ``max_range_mm`` of depth), and the window's weighted residual RMS (mm). All sums
-    are correlations of the image with fixed kernels, so the cost does not depend on the window."""
+    Returns coefficients (H, W, 6) (mm, px), where a fit exists (the pixel measured, at least
+    ``min_fraction`` of its window measured with the six coefficients well determined by those
+    samples, and their depths spanning ≤ ``max_range_mm``), and the window's weighted residual
+    RMS (mm). All sums are correlations of the image with fixed kernels (missing samples weigh
+    zero), so the cost does not depend on the window."""
     valid = np.isfinite(z)
     vf = valid.astype(np.float64)
     z0 = np.where(valid, z, 0.0)
@@ -159,7 +163,9 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float
         return np.asarray(ndimage.correlate1d(a, g1 * t**q, axis=0, mode="constant"))
 
     mom = {(p, q): corr(vf, p, q) for p in range(5) for q in range(5 - p)}
-    ok = ndimage.minimum_filter(vf, size=2 * r + 1, mode="constant") > 0
+    full = ndimage.minimum_filter(vf, size=2 * r + 1, mode="constant") > 0
+    count = ndimage.uniform_filter(vf, size=2 * r + 1, mode="constant") * (2 * r + 1) ** 2
+    ok = full | (valid & (count >= min_fraction * (2 * r + 1) ** 2 - 1e-6))
     span = (ndimage.maximum_filter(np.where(valid, z, -np.inf), size=2 * r + 1)
             - ndimage.minimum_filter(np.where(valid, z, np.inf), size=2 * r + 1))
     ok &= span <= max_range_mm
@@ -170,6 +176,17 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float
     zz = corr(z0 * z0, 0, 0) - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
     A = np.stack([np.stack([mom[(pa + pb, qa + qb)][ok] for pb, qb in _MONOMIALS], -1)
                   for pa, qa in _MONOMIALS], -2)
+    # a partly measured window (a view's border, a lip or lid rim) may leave a coefficient
+    # undetermined (a whole row missing): no fit there
+    part = ~full[ok]
+    if part.any():
+        ev = np.linalg.eigvalsh(A[part])
+        bad = np.flatnonzero(part)[ev[:, 0] <= 1e-4 * ev[:, -1]]
+        if len(bad):
+            keep = np.ones(len(A), dtype=bool)
+            keep[bad] = False
+            ok.flat[np.flatnonzero(ok)[bad]] = False
+            A = A[keep]
     c = np.zeros(z.shape + (6,))
     c[ok] = np.linalg.solve(A, rhs[ok][..., None])[..., 0]
     res2 = np.zeros(z.shape)
@@ -182,8 +199,8 @@ def adaptive_quadrics(z: F64, config: MergeConfig) -> tuple[F64, NDArray[np.bool
     """Per-pixel quadric of a depth image: the 3×3 fit blended into the 5×5 fit where the 5×5
     window is smooth (residual within ``smooth_lo…smooth_hi`` × the image's median residual, which
     tracks the noise level); an edge-preserving denoise that keeps curvature (a 0.3 mm wrinkle)."""
-    cs, oks, _ = fit_quadrics(z, config.fit_small_px, 1, config.fit_max_range_mm)
-    cl, okl, res = fit_quadrics(z, config.fit_large_px, 2, config.fit_max_range_mm)
+    cs, oks, _ = fit_quadrics(z, config.fit_small_px, 1, config.fit_max_range_mm, config.fit_min_fraction)
+    cl, okl, res = fit_quadrics(z, config.fit_large_px, 2, config.fit_max_range_mm, config.fit_min_fraction)
     if not okl.any():
         return cs, oks
     med = float(np.median(res[okl]))
@@ -192,13 +209,16 @@ def adaptive_quadrics(z: F64, config: MergeConfig) -> tuple[F64, NDArray[np.bool
     return a * cl + (1.0 - a) * cs, oks | okl
 
 
-def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64) -> tuple[F64, NDArray[np.bool_]]:
+def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64, partial: bool = False
+                  ) -> tuple[F64, NDArray[np.bool_]]:
     """Depth at continuous pixel coordinates (u, v): the four surrounding pixels' quadrics, each
     evaluated at (u, v), blended bilinearly (a partition of unity, so the result is continuous).
-    Returns the depth and where all four fits exist."""
+    Returns the depth and where all four fits exist; with ``partial``, where the pixels with a fit
+    hold at least half the bilinear weight (their weights renormalised: next to a missing sample)."""
     h, w = ok.shape
     u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     out = np.zeros(len(u))
+    wsum = np.zeros(len(u))
     good = np.ones(len(u), dtype=bool)
     for du0 in (0, 1):
         for dv0 in (0, 1):
@@ -206,9 +226,14 @@ def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64) -> tuple[F64
             wgt = (1.0 - np.abs(u - uu)).clip(0, 1) * (1.0 - np.abs(v - vv)).clip(0, 1)
             x, y = u - uu, v - vv
             c = coef[vv, uu]
+            okc = ok[vv, uu]
+            wgt = np.where(okc, wgt, 0.0) if partial else wgt
             out += wgt * (c[:, 0] + c[:, 1] * x + c[:, 2] * y + c[:, 3] * x * x + c[:, 4] * x * y + c[:, 5] * y * y)
-            good &= ok[vv, uu]
-    return out, good
+            wsum += wgt
+            good &= okc
+    if not partial:
+        return out, good
+    return out / np.maximum(wsum, 1e-12), wsum >= 0.5
 
 
 def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri: NDArray[np.int32],
@@ -243,7 +268,7 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     p_s = apply(invert(T_model_from_scanner), centre + radius.ravel()[cells, None] * d)
     z_s = np.where(p_s[:, 2] > 0, p_s[:, 2], 1.0)
     coef, ok = adaptive_quadrics(mesh.points[..., 2], config)
-    z_q, good = eval_quadrics(coef, ok, u, v)
+    z_q, good = eval_quadrics(coef, ok, u, v, config.eval_partial)
     good &= np.all((B > -0.05) & (B < 1.05), axis=1)  # a degenerate triangle in (φ, ψ): no correction
     D = (p_s / z_s[:, None] * np.where(good, z_q - z_s, 0.0)[:, None]) @ R.T
     near = np.rint(v).astype(np.int64).clip(0, H - 1) * W + np.rint(u).astype(np.int64).clip(0, W - 1)
