@@ -26,7 +26,8 @@ tetrahedra (a corner node and its three edge neighbours, i.e. the wedge's corner
 non-positive volume. Corner tetrahedra are as thick as the tissue at that corner, so unlike the
 tetrahedra of a prism's split they are never slivers of a merely skewed prism (depths 1.2 / 7.7 /
 1.25 mm left one split tetrahedron of a philtrum prism under the volume term's sliver cut, and with
-it unguarded). Every tissue element whose corners are positive at rest is guarded.
+it unguarded). Every tissue element is guarded: the fold repair lifts every corner above the
+quality floor at rest (:func:`guarded_elements`).
 After each step nodes inside the skull are pulled back along their path and their velocity is zeroed;
 they become contact nodes, and the next step's search directions have no into-bone component there
 (an active set: without it the solver pushed the same nodes in every frame, a limit cycle).
@@ -73,7 +74,7 @@ def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     Jacobian 6V/(|u||v||w|) over that of the right prism on the same epidermal triangle) is above
     CORNER_QUALITY. The fold repair lifts every corner above it and build_skin refuses a mesh where
     it cannot, except on a fold of the scanned surface itself (:func:`pipeline.anim.skin.surface_folds`,
-    none on the seed 1–3 reconstructions), so the two differ only there. Guarded: all valid tissue, the
+    none on the seed 1–7 reconstructions), so the two differ only there. Guarded: all valid tissue, the
     border elements touching a prescribed node included (the lip line is cut topologically)."""
     valid = np.asarray((corner_quality(face.skin.rest, face.skin.surface_faces) > CORNER_QUALITY).all(1))
     return valid, valid

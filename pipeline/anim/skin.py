@@ -43,7 +43,7 @@ SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint r
 SOLVE_ROUNDS = 3            # ... in the first of these local-pass + joint-repair rounds, one ring more each round
 SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
 SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
-FOLD_REACH_MM = 2.0         # tissue this near a fold of the epidermis itself counts as on it (surface_folds)
+FOLD_REACH_MM = 3.0         # tissue this near a fold of the epidermis itself counts as on it (surface_folds)
 VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
 
 
@@ -179,7 +179,8 @@ def _fold_faces(rest: F64, f: I64, tets: I64) -> NDArray[np.bool_]:
 
 def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
                  cutis_mm: float) -> tuple[F64, F64, NDArray[np.bool_]]:
-    """Make every prism positive where the surface folds tightly (nostril rims, lip corners, tragus).
+    """Make every prism valid where the surface folds tightly (nostril rims, lip corners, tragus):
+    positive, and every corner's relative quality (:func:`corner_quality`) above CORNER_QUALITY.
 
     There the inward offset along the smoothed normals turns prisms inside out. Each pass finds the
     folded prisms (:func:`_fold_faces`) and changes only their vertices' inner layers: the first
@@ -189,6 +190,11 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
     is tilted towards the inward normals of its folded triangles (where a thin flap's two sides
     averaged the smoothed normal out). The epidermis stays exactly where it was scanned and no node is
     pinned: the repaired tissue moves like any other. Mirror-symmetric meshes stay symmetric.
+    The passes leave corners tilted nearly flat; the quality repair then lifts them: a local
+    candidate pass (:func:`_lift_corners`), then a joint Gauss-Newton repair where it stalls
+    (:func:`_solve_corners`), up to SOLVE_ROUNDS rounds on a wider patch each. Depths never grow
+    beyond the input's. Triangles on or next to a fold of the epidermis itself (:func:`surface_folds`)
+    may stay under the floor (build_skin refuses any other).
 
     v (nv, 3) mm, f (M, 3), edges (E, 2), inward unit directions (nv, 3), depth (nv,) mm. Returns the
     inward unit directions and depths (mm) of the repaired inner layers and which vertices changed."""
@@ -225,23 +231,15 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
-    # (triangles on a fold of the epidermis itself cannot be lifted; where the joint repair, trying
-    # to lift them too, leaves a neighbour under the floor, it runs again without them)
     lifted = off
     sines = _triangle_sines(v[f])
-    folds = surface_folds(v, f)
-    none = np.zeros(len(f), dtype=bool)
-    for skip in (none, folds) if folds.any() else (none,):
-        for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
-            lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm, none)
-            D, H = _inner_nodes(v, lifted, cutis_mm)
-            q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
-            done = bool((q[~folds] > 1.5 * CORNER_QUALITY).all())
-            if done:
-                break
-            lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, (q < REPAIR_TARGET) & ~skip, rings, skip)
-        if done:
+    for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
+        lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm)
+        D, H = _inner_nodes(v, lifted, cutis_mm)
+        q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
+        if (q > 1.5 * CORNER_QUALITY).all():
             break
+        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings)
     changed = (hits > 0) | (np.linalg.norm(lifted - off, axis=1) > 1e-9)
     d = np.linalg.norm(lifted, axis=1)
     return lifted / d[:, None], d, changed
@@ -383,13 +381,12 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
 
 
 def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, normal_in: F64,
-                  cutis_mm: float, skip: NDArray[np.bool_]) -> F64:
+                  cutis_mm: float) -> F64:
     """Greedy local pass of the quality repair: each vertex of a triangle whose worst corner is below
     REPAIR_TARGET takes, among candidate offsets (directions: its own, the unsmoothed inward normal, its
     neighbours' mean, the best visible one, and halfway blends; depths: its own, its neighbours' mean,
     0.7 and 0.5 of it, MIN_DEPTH_MM; never deeper than ``depth_max``), the one whose incident
-    triangles' worst corner is best (ties: the smallest move; triangles ``skip`` are neither lifted
-    nor scored), if that beats its current offset. All
+    triangles' worst corner is best (ties: the smallest move), if that beats its current offset. All
     vertices move at once (Jacobi), so the result does not depend on the vertex order."""
     nv = len(v)
     sines = _triangle_sines(v[f])
@@ -401,7 +398,7 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
     stall = 0
     for _ in range(QUALITY_PASSES):
         D, H = _inner_nodes(v, off, cutis_mm)
-        bad = (_prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET) & ~skip
+        bad = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET
         n_bad = int(bad.sum())
         stall = 0 if n_bad < best_bad else stall + 1
         best_bad = min(best_bad, n_bad)
@@ -429,7 +426,7 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
         Dv, Hv = _inner_nodes(Ev, Of, cutis_mm)
         q = _prism_quality(Ev, Dv, Hv, sines[t][:, None]).min(axis=(2, 3))   # (R, K)
         score = np.full(C.shape[:2], np.inf)
-        np.minimum.at(score, owner, np.where(skip[t][:, None], np.inf, q))
+        np.minimum.at(score, owner, q)
         # the best score, then the smallest move, each compared with a tolerance so that mirror-image
         # vertices (equal up to round-off) choose alike
         s = np.minimum(score, REPAIR_TARGET)
@@ -443,19 +440,19 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
 
 
 def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_],
-                   rings: int, skip: NDArray[np.bool_]) -> F64:
+                   rings: int) -> F64:
     """Joint quality repair where the local pass stalls (a corner one vertex cannot fix alone): damped
     Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within ``rings`` rings of the
     ``bad`` triangles. Residuals: every corner of their triangles below REPAIR_TARGET,
     (REPAIR_TARGET − q)/REPAIR_TARGET; the move from the start, √SOLVE_REGULARISATION·Δ; the depth
     above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). Stops when every corner is 1.5× above
-    the floor. Triangles ``skip`` carry no residuals."""
+    the floor."""
     nv = len(v)
     mov = np.zeros(nv, dtype=bool)
     mov[f[bad]] = True
     for _ in range(rings):
         mov[f[mov[f].any(1)]] = True
-    el = mov[f].any(1) & ~skip
+    el = mov[f].any(1)
     cs = corner_tets(f, nv)[:, :, el].reshape(-1, 4)
     sn = np.broadcast_to(_triangle_sines(v[f[el]]).T[None, [0, 1, 2, 0, 1, 2]], (2, 6, int(el.sum()))).reshape(-1)
     idx = np.nonzero(mov)[0]
