@@ -231,15 +231,20 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
+    # triangles on or next to a fold of the epidermis itself (surface_folds) cannot be lifted: their
+    # vertices keep the passes' layers and their corners are not aimed at
+    folds = surface_folds(v, f)
+    frozen = np.zeros(nv, dtype=bool)
+    frozen[f[folds]] = True
     lifted = off
     sines = _triangle_sines(v[f])
     for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
-        lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm)
+        lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm, frozen)
         D, H = _inner_nodes(v, lifted, cutis_mm)
-        q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
+        q = np.where(folds, np.inf, _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)))
         if (q > 1.5 * CORNER_QUALITY).all():
             break
-        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings)
+        lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings, frozen)
     changed = (hits > 0) | (np.linalg.norm(lifted - off, axis=1) > 1e-9)
     d = np.linalg.norm(lifted, axis=1)
     return lifted / d[:, None], d, changed
@@ -380,13 +385,22 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
     return out
 
 
+def _touch(f: I64, tris: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Triangles (M,) sharing a vertex with the triangles ``tris``: those whose vertices the quality
+    repair keeps (see repair_folds), with the ones it cannot lift."""
+    vm = np.zeros(int(f.max()) + 1, dtype=bool)
+    vm[f[tris]] = True
+    out: NDArray[np.bool_] = np.asarray(vm[f].any(1))
+    return out
+
 def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, normal_in: F64,
-                  cutis_mm: float) -> F64:
+                  cutis_mm: float, frozen: NDArray[np.bool_]) -> F64:
     """Greedy local pass of the quality repair: each vertex of a triangle whose worst corner is below
     REPAIR_TARGET takes, among candidate offsets (directions: its own, the unsmoothed inward normal, its
     neighbours' mean, the best visible one, and halfway blends; depths: its own, its neighbours' mean,
     0.7 and 0.5 of it, MIN_DEPTH_MM; never deeper than ``depth_max``), the one whose incident
-    triangles' worst corner is best (ties: the smallest move), if that beats its current offset. All
+    triangles' worst corner is best (ties: the smallest move), if that beats its current offset; the
+    ``frozen`` vertices keep theirs. All
     vertices move at once (Jacobi), so the result does not depend on the vertex order."""
     nv = len(v)
     sines = _triangle_sines(v[f])
@@ -398,13 +412,14 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
     stall = 0
     for _ in range(QUALITY_PASSES):
         D, H = _inner_nodes(v, off, cutis_mm)
-        bad = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET
+        bad = (_prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)) < REPAIR_TARGET) & ~frozen[f].all(1)
         n_bad = int(bad.sum())
         stall = 0 if n_bad < best_bad else stall + 1
         best_bad = min(best_bad, n_bad)
         if n_bad == 0 or stall >= QUALITY_STALL:
             break
         verts = np.unique(f[bad])
+        verts = verts[~frozen[verts]]
         rows, owner = _rows(start, verts)
         d = np.linalg.norm(off, axis=1)
         lap = (W @ off) / deg[:, None]
@@ -440,18 +455,19 @@ def _lift_corners(v: F64, f: I64, W: sp.csr_matrix, off: F64, depth_max: F64, no
 
 
 def _solve_corners(v: F64, f: I64, off: F64, depth_max: F64, cutis_mm: float, bad: NDArray[np.bool_],
-                   rings: int) -> F64:
+                   rings: int, frozen: NDArray[np.bool_]) -> F64:
     """Joint quality repair where the local pass stalls (a corner one vertex cannot fix alone): damped
     Gauss-Newton (Levenberg-Marquardt) on the offsets of the vertices within ``rings`` rings of the
     ``bad`` triangles. Residuals: every corner of their triangles below REPAIR_TARGET,
     (REPAIR_TARGET − q)/REPAIR_TARGET; the move from the start, √SOLVE_REGULARISATION·Δ; the depth
-    above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). Stops when every corner is 1.5× above
-    the floor."""
+    above ``depth_max`` or below MIN_DEPTH_MM (×10 per mm). ``frozen`` vertices stay. Stops when
+    every corner is 1.5× above the floor."""
     nv = len(v)
     mov = np.zeros(nv, dtype=bool)
     mov[f[bad]] = True
     for _ in range(rings):
         mov[f[mov[f].any(1)]] = True
+    mov &= ~frozen
     el = mov[f].any(1)
     cs = corner_tets(f, nv)[:, :, el].reshape(-1, 4)
     sn = np.broadcast_to(_triangle_sines(v[f[el]]).T[None, [0, 1, 2, 0, 1, 2]], (2, 6, int(el.sum()))).reshape(-1)
@@ -580,7 +596,7 @@ def build_skin(vertices: F64, faces: I64, depth_fn: Callable[[F64, F64], F64], p
                              "rest; the mesh normals are inconsistent (faces must be counter-clockwise "
                              "from outside)")
     poor = (corner_quality(rest, f) <= CORNER_QUALITY).any(axis=(0, 1))
-    if poor.any() and (poor := poor & ~surface_folds(v, f)).any():
+    if poor.any() and (poor := poor & ~_touch(f, surface_folds(v, f))).any():
         raise AnimationError(f"{int(poor.sum())} of {len(f)} tissue elements keep a corner flatter than "
                              f"{CORNER_QUALITY} of a right prism after the fold repair; the simulation mesh "
                              "is too rough there (use more simulation triangles or smooth the surface)")
