@@ -231,9 +231,9 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
-    # triangles on or next to a fold of the epidermis itself (surface_folds) cannot be lifted: their
-    # vertices keep the passes' layers and their corners are not aimed at
-    folds = surface_folds(v, f)
+    # triangles on a fold of the epidermis itself (surface_folds) cannot be lifted: their vertices
+    # keep the passes' layers and their corners are not aimed at
+    folds = surface_folds(v, f, 0.0)
     frozen = np.zeros(nv, dtype=bool)
     frozen[f[folds]] = True
     lifted = off
@@ -357,14 +357,14 @@ def _visible_directions(u0: F64, inward_fn: F64, tri: I64, owner: I64, iteration
     return x
 
 
-def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
+def surface_folds(v: F64, f: I64, reach_mm: float = FOLD_REACH_MM) -> NDArray[np.bool_]:
     """Triangles (M,) on or next to a fold of the epidermis itself (a decimated flap at a nostril
     rim): a vertex where no inward direction u has u·n > CORNER_QUALITY for all its triangles' inward
     normals n, so that no inner layer can give their epidermal corners the floor's quality, and every
-    triangle with a vertex within FOLD_REACH_MM of that fold's triangles (the tissue squeezed between
-    the fold's sides). Decided by a linear programme per vertex (max t with N u ≥ t, u in the unit
-    box; its optimum bounds the unit-vector one from above), so a vertex is called folded only when
-    it is."""
+    triangle with a vertex within ``reach_mm`` of that fold's triangles (the tissue squeezed between
+    the fold's sides; 0: the fold's triangles only). Decided by a linear programme per vertex (max t
+    with N u ≥ t, u in the unit box; its optimum bounds the unit-vector one from above), so a vertex
+    is called folded only when it is."""
     fin = -np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     fin /= np.maximum(np.linalg.norm(fin, axis=1), 1e-12)[:, None]
     start, tri, _ = _incidence(f, len(v))
@@ -377,10 +377,10 @@ def surface_folds(v: F64, f: I64) -> NDArray[np.bool_]:
         lp = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.c_[-N, np.ones(len(N))], b_ub=np.zeros(len(N)),
                      bounds=[(-1.0, 1.0)] * 3 + [(None, 1.0)])
         folded[i] = lp.status == 0 and -lp.fun <= CORNER_QUALITY
-    if not folded.any():
-        return np.zeros(len(f), dtype=bool)
+    if not folded.any() or reach_mm <= 0.0:
+        return np.asarray(folded[f].any(1))
     fold_v = np.unique(f[folded[f].any(1)])
-    near = cKDTree(v[fold_v]).query(v, distance_upper_bound=FOLD_REACH_MM)[0] < FOLD_REACH_MM
+    near = cKDTree(v[fold_v]).query(v, distance_upper_bound=reach_mm)[0] < reach_mm
     out: NDArray[np.bool_] = np.asarray(near[f].any(1))
     return out
 
