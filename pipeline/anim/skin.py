@@ -231,17 +231,17 @@ def repair_folds(v: F64, f: I64, edges: I64, inward: F64, depth: F64,
         off[tilt] = u * (d[tilt] / np.linalg.norm(u, axis=1))[:, None]
     # then every corner above the floor, never deeper than before the repair
     depth_max = np.maximum(depth, np.linalg.norm(off, axis=1))
-    # triangles on a fold of the epidermis itself (surface_folds) cannot be lifted: their vertices
-    # keep the passes' layers and their corners are not aimed at
-    folds = surface_folds(v, f, 0.0)
-    frozen = np.zeros(nv, dtype=bool)
-    frozen[f[folds]] = True
+    # a patch of the epidermis folded over itself with no unfolded tissue within two rings (a closed
+    # bubble the decimation left) has nothing to lift towards: it keeps the passes' layers
+    touches = np.zeros(nv, dtype=bool)
+    touches[f[~surface_folds(v, f, 0.0)]] = True
+    frozen = ~(touches | (W @ touches.astype(np.float64) > 0))
     lifted = off
     sines = _triangle_sines(v[f])
     for rings in range(SOLVE_RINGS, SOLVE_RINGS + SOLVE_ROUNDS):   # a wider patch each round
         lifted = _lift_corners(v, f, W, lifted, depth_max, -vertex_normals(v, f)[0], cutis_mm, frozen)
         D, H = _inner_nodes(v, lifted, cutis_mm)
-        q = np.where(folds, np.inf, _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2)))
+        q = _prism_quality(v[f], D[f], H[f], sines).min(axis=(1, 2))
         if (q > 1.5 * CORNER_QUALITY).all():
             break
         lifted = _solve_corners(v, f, lifted, depth_max, cutis_mm, q < REPAIR_TARGET, rings, frozen)
