@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from pipeline.face_model import load_face_model
 from pipeline.recon import evaluate as ev
@@ -87,6 +89,11 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
     _, _, res, acc = run
     assert acc["interior_holes"] == 0
     assert res.report["figures"]["edit"]["holes_filled"] > 0
+    # one surface: no small piece the triangulation split off survives (subject 1 had two)
+    f = res.full_mesh.faces
+    inc = sp.csr_matrix((np.ones(f.size), (f.ravel(), np.repeat(np.arange(len(f)), 3))),
+                        shape=(len(res.full_mesh.vertices), len(f)))
+    assert connected_components(inc @ inc.T, directed=False)[0] == 1
     assert acc["filled_patches_outside_nostrils"]["rms_mm"] <= 0.4
     assert acc["filled_patches_all"]["rms_mm"] <= 0.45  # incl. nostril openings (cavities in the truth)
 
@@ -94,10 +101,9 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # target 0.99: reached on this subject (0.990) and subject 3, not on subject 2 (0.985) with the
-    # edge tests (crease line, free space on edges); asserted with a margin of two spikes,
-    # docs/reconstruction.md
-    assert s["removed_fraction"] >= 0.985
+    # the 0.99, reached on subjects 1-3 (this one: 0.9904) but not on every
+    # held-out subject (docs/reconstruction.md)
+    assert s["removed_fraction"] >= 0.99
     assert s["good_removed_fraction"] < 0.01
     # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
     bins = s["by_injected_offset_mm"]

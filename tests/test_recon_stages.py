@@ -13,7 +13,7 @@ from pipeline.face_model import FaceModel
 from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
 from pipeline.gltf import build_glb
 from pipeline.recon import cache
-from pipeline.recon.edit import boundary_components, close_small_loops, fair_fill
+from pipeline.recon.edit import boundary_components, close_small_loops, drop_small_components, fair_fill
 from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes
 from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
@@ -418,3 +418,17 @@ def test_quadric_target_follows_the_curvature_between_samples() -> None:
     err_lin = np.abs(np.linalg.norm(lin[ok] - [0.0, 0.0, 1000.0], axis=1) - 20.0)
     assert ok.sum() > 1000
     assert np.median(err_lin) > 0.02 and np.median(err_q) < 0.4 * np.median(err_lin)
+
+
+def test_small_mesh_components_are_dropped() -> None:
+    # a 10 x 10 mm square sheet, and a two-triangle 1 mm piece touching it only by being near
+    big_v = np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], dtype=float)
+    small_v = big_v / 10.0 + [20.0, 0.0, 0.0]
+    v = np.concatenate([small_v, big_v])
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    v2, f2, kept, removed = drop_small_components(v, f, min_area_mm2=50.0)
+    assert removed == 1 and len(f2) == 2 and len(v2) == 4
+    np.testing.assert_array_equal(v2, big_v)
+    np.testing.assert_array_equal(v[kept][f2], v[f[2:]])
+    # the largest component stays whatever the threshold
+    assert drop_small_components(v, f, min_area_mm2=1e9)[3] == 1

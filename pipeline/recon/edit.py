@@ -223,6 +223,30 @@ def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     return loops
 
 
+def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2: float
+                          ) -> tuple[F64, NDArray[np.int64], NDArray[np.int64], int]:
+    """Remove the mesh's connected components (by shared vertices) smaller than ``min_area_mm2``, the
+    largest always kept. The grid's island test (8-connected cells) cannot see pieces that only the
+    triangulation separates (one diagonal per cell, steep triangles left out), so it is repeated on
+    the mesh. Returns vertices, faces, the kept input vertex of each output vertex, and the number of
+    components removed. vertices (N, 3) mm, faces (M, 3)."""
+    nv, m = len(vertices), len(faces)
+    inc = sp.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))), shape=(nv, m))
+    n, lab = connected_components(inc @ inc.T, directed=False)
+    tri_lab = lab[faces[:, 0]]
+    p = vertices[faces]
+    area = np.bincount(tri_lab, weights=0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1),
+                       minlength=n)
+    keep_lab = area >= min_area_mm2
+    keep_lab[int(np.argmax(area))] = True
+    used = np.bincount(tri_lab, minlength=n) > 0
+    keep_f = keep_lab[tri_lab]
+    kept_v = np.unique(faces[keep_f])
+    remap = np.full(nv, -1, dtype=np.int64)
+    remap[kept_v] = np.arange(len(kept_v))
+    return vertices[kept_v], remap[faces[keep_f]], kept_v.astype(np.int64), int((used & ~keep_lab).sum())
+
+
 def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int = 80
                       ) -> tuple[F64, NDArray[np.int64], int]:
     """Mesh growth for the small holes the grid triangulation leaves where covered cells touch only

@@ -24,7 +24,14 @@ from pipeline.face_model import FaceModel, save_face_model
 from pipeline.geometry import Intrinsics, T_scanner_from_model, invert
 from pipeline.gltf import build_glb
 from pipeline.recon.cache import StageCache, hash_array
-from pipeline.recon.edit import EditConfig, EditResult, boundary_components, close_small_loops, edit_grid
+from pipeline.recon.edit import (
+    EditConfig,
+    EditResult,
+    boundary_components,
+    close_small_loops,
+    drop_small_components,
+    edit_grid,
+)
 from pipeline.recon.errors import LandmarkError, ReconstructionError, ViewDataError
 from pipeline.recon.freespace import FreeSpaceConfig, FreeSpaceResult, remove_free_space_spikes
 from pipeline.recon.lift import LiftConfig, lift_landmarks
@@ -261,7 +268,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         "edit", (cfg.edit, cfg.merge.spacing_mm), {"merge": k_merge},
         lambda: edit_grid(mr.grid, cfg.merge.spacing_mm, cfg.edit)))
     assert isinstance(er, EditResult)
-    fm = timed("edit", lambda: _full_mesh(er))
+    fm = timed("edit", lambda: _full_mesh(er, cfg.edit.min_island_mm2))
     figures["edit"] = {**er.report, "vertices": len(fm.vertices), "triangles": len(fm.faces),
                        "open_boundaries": len(boundary_components(fm.faces, len(fm.vertices)))}
     # 6. reduction
@@ -298,9 +305,11 @@ def _merge_small(mr: MergeResult) -> MergeResult:
     return MergeResult(grid=mr.grid, per_view_radius={}, per_view_weight={}, report=mr.report)
 
 
-def _full_mesh(er: EditResult) -> FullMesh:
+def _full_mesh(er: EditResult, min_island_mm2: float) -> FullMesh:
     v, f, cells = grid_mesh(er.grid)
-    filled = er.grid.filled.ravel()[cells]
+    v, f, kept, n_islands = drop_small_components(v, f, min_island_mm2)
+    er.report["mesh_islands_removed"] = n_islands
+    filled = er.grid.filled.ravel()[cells[kept]]
     v2, f2, n_closed = close_small_loops(v, f)
     er.report["small_loops_closed"] = n_closed
     return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
