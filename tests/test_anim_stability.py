@@ -281,8 +281,9 @@ def test_equilibrium_is_reached_and_is_a_force_test(face: Face) -> None:
     res = run_to_equilibrium(face, act, jaw, max_steps=240)
     assert res.at_equilibrium and res.steps < 240
     assert res.correction_mm < EQUILIBRIUM_MM and res.inverted == 0
-    # "at rest" by a lax speed test after two frames, but the force test still says no
-    early = run_to_equilibrium(face, act, jaw, max_steps=2, speed_mm_s=1e9, hold=1)
+    # "at rest" by a lax speed test after two one-iteration frames, but the force test still says no
+    early = run_to_equilibrium(face, act, jaw, max_steps=2, speed_mm_s=1e9, hold=1,
+                               solver=ImplicitEuler(face, FRAME_S, max_iterations=1))
     assert early.at_rest and not early.at_equilibrium and early.correction_mm > EQUILIBRIUM_MM
 
 

@@ -20,6 +20,7 @@ from pipeline.anim.skin import (
     SkinParams,
     build_skin,
     smooth_normals,
+    unfold_surface,
     unique_edges,
     vertex_normals,
     weld_vertices,
@@ -146,6 +147,8 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wv, weld = weld_vertices(vertices)
     wf = weld[np.asarray(faces, dtype=np.int64)]
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
+    # a fold of the surface itself would leave tissue no inner layer can make valid (and unguarded)
+    wv = unfold_surface(wv, wf)
     edges_w, border_e = unique_edges(wf)
     n_w = smooth_normals(vertex_normals(wv, wf)[0], edges_w)
     table = interpolate_depth(wv, pts, deps)

@@ -43,6 +43,7 @@ SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint r
 SOLVE_ROUNDS = 3            # ... in the first of these local-pass + joint-repair rounds, one ring more each round
 SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
 SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
+UNFOLD_PASSES = 10          # smoothing passes that open folds of the surface itself (unfold_surface)
 FOLD_REACH_MM = 3.0         # tissue this near a fold of the epidermis itself counts as on it (surface_folds)
 VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
 
@@ -383,6 +384,32 @@ def surface_folds(v: F64, f: I64, reach_mm: float = FOLD_REACH_MM) -> NDArray[np
     near = cKDTree(v[fold_v]).query(v, distance_upper_bound=reach_mm)[0] < reach_mm
     out: NDArray[np.bool_] = np.asarray(near[f].any(1))
     return out
+
+
+def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> F64:
+    """The surface with its folds (:func:`surface_folds` at reach 0: a decimated flap at a nostril rim,
+    where no inner layer can make the tissue valid) smoothed out: each pass moves the folded
+    triangles' vertices, the open border's excepted, halfway to their neighbours' mean (uniform
+    weights, so a mirror-symmetric mesh stays symmetric). v (nv, 3) mm, f (M, 3); returns the new
+    vertices (nv, 3) mm. Raises AnimationError when folds remain after ``passes``."""
+    edges, border_e = unique_edges(f)
+    border = np.zeros(len(v), dtype=bool)
+    border[edges[border_e].ravel()] = True
+    W = _adjacency(edges, len(v))
+    deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
+    x = np.array(v, dtype=np.float64)
+    for _ in range(passes):
+        folded = surface_folds(x, f, 0.0)
+        if not folded.any():
+            return x
+        verts = np.unique(f[folded])
+        verts = verts[~border[verts]]
+        x[verts] = 0.5 * x[verts] + 0.5 * ((W @ x) / deg[:, None])[verts]
+    if (folded := surface_folds(x, f, 0.0)).any():
+        raise AnimationError(f"{int(folded.sum())} triangles of the face mesh fold over (the surface turns "
+                             f"back on itself) and {passes} smoothing passes did not open them; smooth or "
+                             "re-mesh the surface there")
+    return x
 
 
 def _touch(f: I64, tris: NDArray[np.bool_]) -> NDArray[np.bool_]:
