@@ -1,5 +1,6 @@
 """Animation speed on ONE core: frames per second (1 frame = 1/60 s simulated), ms per step, steps to
-equilibrium, at the paper's size (~7,200 tissue elements) and 4× (~28,800), for the frame-rate solver
+equilibrium, at the paper's size (~7,200 tissue elements) and 4× (~28,800), both the simulation mesh
+``station animate`` builds from a real reconstruction (simulated session, seed 1), for the frame-rate solver
 at several iterations per frame, a projective-dynamics-style fixed-matrix iteration, and the paper's
 semi-implicit reference. Equilibrium = speed < 5 mm/s AND ‖A⁻¹r‖∞ < 0.1 mm for 3 frames in a row
 (pipeline.anim.simulate). The load average is printed because the machine is shared.
@@ -16,6 +17,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 
 import json  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -23,8 +25,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from pipeline.anim.animate import prepare_simulation  # noqa: E402
 from pipeline.anim.dynamics import ImplicitEuler, StepInfo, SymplecticEuler, stable_symplectic_dt  # noqa: E402
-from pipeline.anim.face import build_face  # noqa: E402
 from pipeline.anim.facs import BASIC_EXPRESSIONS, controls_from_aus  # noqa: E402
 from pipeline.anim.simulate import (  # noqa: E402
     FRAME_S,
@@ -32,19 +34,10 @@ from pipeline.anim.simulate import (  # noqa: E402
     STATIC_STEP_MM,
     run_to_equilibrium,
 )
-from tests.test_anim_fixtures import small_face  # noqa: E402
-
-
-def subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Midpoint subdivision: every triangle into four."""
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    ue, inv = np.unique(e, axis=0, return_inverse=True)
-    mid = len(v) + inv.reshape(3, -1).T               # midpoint of edges (01, 12, 20) per face
-    nv = np.concatenate([v, 0.5 * (v[ue[:, 0]] + v[ue[:, 1]])])
-    a, b, c = f[:, 0], f[:, 1], f[:, 2]
-    m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
-    nf = np.concatenate([np.stack(t, 1) for t in ((a, m01, m20), (m01, b, m12), (m20, m12, c), (m01, m12, m20))])
-    return nv, nf
+from pipeline.face_model import FaceModel, load_face_model  # noqa: E402
+from pipeline.recon.run import reconstruct  # noqa: E402
+from pipeline.session_format import read_session  # noqa: E402
+from simulator.sessions import write_simulated_session  # noqa: E402
 
 
 def _num(v: float, digits: int) -> float | None:
@@ -111,12 +104,12 @@ def implicit(face: object, iterations: int, max_steps: int, step_mm: float = 0.0
             "max_displacement_mm": round(res.max_displacement_mm, 2) if finite else None}
 
 
-def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: tuple[int, ...],
+def bench(model: FaceModel, sim_elements: int, iterations: tuple[int, ...],
           max_steps: int, reference: bool) -> dict[str, object]:
     """Frame solver at each of ``iterations`` per frame, then the expression-target configuration of
     run_to_equilibrium; with ``reference`` also the fixed-matrix iteration and semi-implicit Euler."""
     t0 = time.perf_counter()
-    face = build_face(v, f, lm)
+    face = prepare_simulation(model, sim_elements).face      # decimation, skin, muscles, embedding
     build_s = time.perf_counter() - t0
     act, jaw = controls_from_aus(BASIC_EXPRESSIONS["happiness"])
     out: dict[str, object] = {
@@ -161,10 +154,12 @@ def bench(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], iterations: t
 
 
 def main() -> None:
-    v, f, lm, _ = small_face(False, 7200)
-    out: dict[str, object] = {"threads": 1, "paper_size": bench(v, f, lm, (1, 2), 240, True)}
-    v4, f4 = subdivide(v, f)
-    out["four_times"] = bench(v4, f4, lm, (1,), 150, False)
+    with tempfile.TemporaryDirectory(prefix="bench-animation-") as tmp:
+        write_simulated_session(Path(tmp) / "session", seed=1)
+        reconstruct(read_session(Path(tmp) / "session"), Path(tmp) / "model")
+        model = load_face_model(Path(tmp) / "model")
+    out: dict[str, object] = {"threads": 1, "paper_size": bench(model, 7200, (1, 2), 240, True),
+                              "four_times": bench(model, 4 * 7200, (1,), 150, False)}
     print(json.dumps(out, indent=2))
 
 
