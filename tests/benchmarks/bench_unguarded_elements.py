@@ -73,7 +73,10 @@ def main() -> None:
                      "unguarded_with_a_corner_sign_flip": int((flipped & unguarded).sum()),
                      "of_them_invalid_at_rest": int((flipped & ~valid).sum()),
                      "of_them_lip_cut": int((flipped & valid & ~guarded).sum()),
-                     "all_elements_with_a_corner_sign_flip": int(flipped.sum())}
+                     "all_elements_with_a_corner_sign_flip": int(flipped.sum()),
+                     # positive is not the same as sound: how far the barrier lets a corner be squeezed
+                     "min_corner_volume_ratio": round(float((v / v0).min()), 5),
+                     "corners_below_5pct_of_rest": int((v / v0 < 0.05).sum())}
     out["expressions"] = per
     print(json.dumps(out, indent=2))
 
