@@ -118,8 +118,8 @@ def test_every_element_of_a_reconstruction_is_valid_and_guarded(face: Face) -> N
     assert abs(m - SIM_ELEMENTS) <= 0.05 * SIM_ELEMENTS
     folds = _folds(face)
     assert folds.sum() <= 0.001 * m
-    valid, guarded = guarded_elements(face)
-    assert (valid | folds).all() and np.array_equal(valid, guarded)
+    valid = guarded_elements(face)
+    assert (valid | folds).all()
     quality = corner_quality(face.skin.rest, face.skin.surface_faces).min(axis=(0, 1))
     assert quality[~folds].min() > CORNER_QUALITY
     assert len(Springs(face).corners) == 6 * int(valid.sum())    # the solver guards all 6 corners of each

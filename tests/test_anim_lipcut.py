@@ -141,8 +141,7 @@ def test_on_a_real_reconstruction_all_tissue_is_whole_and_the_mouth_opens(tmp_pa
     face = sim.face
     s, cut = face.skin, face.lip_cut
     nv = s.nv
-    valid, guarded = guarded_elements(face)
-    assert np.array_equal(valid, guarded)                                  # nothing left out for the lip line
+    assert guarded_elements(face).all()                                    # nothing left out for the lip line
     assert len(cut.chain) >= 8 and nv == cut.n_uncut + len(cut.chain) - 2
     # upper and lower tissue along the slit share no node but the corners'
     m = len(s.surface_faces)

@@ -119,7 +119,7 @@ def test_skewed_prisms_never_invert(skewed_face: Face) -> None:
     any frame, also not by the old mean-volume count, and the elements with a sliver split tetrahedron
     (unguarded by the volume term before) are guarded."""
     face = skewed_face
-    valid, guard = guarded_elements(face)
+    guard = guarded_elements(face)
     skew = _sliver_split(face) & guard
     assert skew.sum() >= 20, "the test face must have skewed prisms"
     m = len(face.skin.surface_faces)
@@ -142,7 +142,7 @@ def test_the_count_and_the_solver_share_one_definition(face: Face) -> None:
     """Face.inverted counts exactly the elements whose guarded corners the solver's energy rejects:
     random states, and one state with a single element's inner node pushed through its outer triangle."""
     springs = Springs(face)
-    guard = guarded_elements(face)[1]
+    guard = guarded_elements(face)
     none = np.zeros(len(springs.C0), dtype=bool)
     rng = np.random.default_rng(4)
     for sigma in (0.05, 0.4, 1.0):

@@ -67,25 +67,25 @@ CARRY_RATIO = 0.3            # ... back to this fraction of rest volume (above t
 VOLUME_LUMP = 4.0            # lumped volume stiffness scale in A (fewer line-search trials than 0.2 or 1.5)
 
 
-def guarded_elements(face: Face) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Which prismatic elements (2, M) are valid at rest, and which of those the solver guards.
-
-    Valid: every corner's relative quality (:func:`pipeline.anim.skin.corner_quality`, its scaled
+def guarded_elements(face: Face) -> NDArray[np.bool_]:
+    """The prismatic elements (2, M) the solver guards: those valid at rest, where every corner's
+    relative quality (:func:`pipeline.anim.skin.corner_quality`, its scaled
     Jacobian 6V/(|u||v||w|) over that of the right prism on the same epidermal triangle) is above
     CORNER_QUALITY. The fold repair lifts every corner above it and build_skin refuses a mesh where
     it cannot, except on a fold of the scanned surface itself (:func:`pipeline.anim.skin.surface_folds`,
-    none on the seed 1–7 reconstructions), so the two differ only there. Guarded: all valid tissue, the
-    border elements touching a prescribed node included (the lip line is cut topologically)."""
-    valid = np.asarray((corner_quality(face.skin.rest, face.skin.surface_faces) > CORNER_QUALITY).all(1))
-    return valid, valid
+    which build_face opens first, skin.unfold_surface). The border elements touching a prescribed
+    node are included, and the lip line is cut topologically, so nothing valid is left out."""
+    quality = corner_quality(face.skin.rest, face.skin.surface_faces)
+    out: NDArray[np.bool_] = np.asarray((quality > CORNER_QUALITY).all(1))
+    return out
 
 
 def inverted_elements(face: Face, x: F64) -> NDArray[np.bool_]:
     """(2, M) elements valid at rest with a corner tetrahedron of non-positive volume at positions x
-    (n, 3) mm. Tissue inversions are ``inverted_elements(face, x) & guarded_elements(face)[1]``."""
+    (n, 3) mm. These are the tissue inversions."""
     s = face.skin
     m = len(s.surface_faces)
-    valid = guarded_elements(face)[0]
+    valid = guarded_elements(face)
     out: NDArray[np.bool_] = valid & (tet_volumes(x, corner_tets(s.surface_faces, s.nv).reshape(-1, 4))
                                       .reshape(2, 6, m) <= 0).any(1)
     return out
@@ -129,7 +129,7 @@ class Springs:
         self.kv = 0.5 * face.volume_kpa[t.max(axis=1) // s.nv] * np.abs(self.V0)
         # corner tetrahedra of the guarded tissue elements: no accepted trial makes one non-positive
         corners = corner_tets(s.surface_faces, s.nv)
-        guard = np.broadcast_to(guarded_elements(face)[1][:, None, :], corners.shape[:3])
+        guard = np.broadcast_to(guarded_elements(face)[:, None, :], corners.shape[:3])
         self.corners = np.ascontiguousarray(corners[guard], dtype=np.int64)
         # per-iteration shrink floor: none on the border elements, which the prescribed move squeezes
         # (the floor there held the tissue next to the border back, 0.3 mm less AU15 in 40 frames)

@@ -85,9 +85,9 @@ class Face:
         """Inverted tissue elements at ``x``, border elements included: the solver's definition and
         guarded set (:func:`pipeline.anim.dynamics.inverted_elements`, ``guarded_elements``); the one
         count of tests, benchmarks and ``station animate``."""
-        from pipeline.anim.dynamics import guarded_elements, inverted_elements
+        from pipeline.anim.dynamics import inverted_elements
 
-        return int((inverted_elements(self, x) & guarded_elements(self)[1]).sum())
+        return int(inverted_elements(self, x).sum())
 
     def prescribed_elements(self) -> BOOL:
         """(2, M) prismatic elements touching a kinematic node (the border the bone moves); guarded
@@ -98,9 +98,9 @@ class Face:
 
     def inverted_prescribed(self, x: F64) -> int:
         """The border part of :meth:`inverted`: inverted guarded elements among :meth:`prescribed_elements`."""
-        from pipeline.anim.dynamics import guarded_elements, inverted_elements
+        from pipeline.anim.dynamics import inverted_elements
 
-        return int((inverted_elements(self, x) & guarded_elements(self)[1] & self.prescribed_elements()).sum())
+        return int((inverted_elements(self, x) & self.prescribed_elements()).sum())
 
     @property
     def n(self) -> int:

@@ -1,6 +1,6 @@
 """What the inversion guard does not cover: on a real reconstruction (seed 1, default simulation size),
-the tissue elements the solver neither guards nor counts (invalid at rest: a corner under the quality
-floor; lip_cut: valid but exempt, which the topological lip cut made none), and how many of them end
+the tissue elements the solver neither guards nor counts (a corner under the quality floor at rest;
+since the topological lip cut nothing valid is exempt, so that is the whole of it), and how many of them end
 each basic expression with a corner tetrahedron whose volume changed sign from rest; also the sign
 flips over all elements and the build time of the skin lattice (the fold and quality repair). Prints JSON.
 
@@ -53,13 +53,12 @@ def main() -> None:
     face_module.build_skin = build_skin
     s = face.skin
     m = len(s.surface_faces)
-    valid, guarded = guarded_elements(face)
+    guarded = guarded_elements(face)
     corners = corner_tets(s.surface_faces, s.nv).reshape(-1, 4)
     v0 = tet_volumes(s.rest, corners).reshape(2, 6, m)
     unguarded = ~guarded
     quality = corner_quality(s.rest, s.surface_faces)
     out: dict[str, object] = {"seed": args.seed, "elements": 2 * m, "unguarded": int(unguarded.sum()),
-                              "invalid_at_rest": int((~valid).sum()), "lip_cut": int((valid & ~guarded).sum()),
                               "corner_quality_floor": CORNER_QUALITY,
                               "worst_corner_quality_at_rest": round(float(quality.min()), 4),
                               "skin_build_cpu_s": round(sum(build_s), 2)}
@@ -71,8 +70,6 @@ def main() -> None:
         flipped = ((np.sign(v) != np.sign(v0)) & (v0 != 0)).any(1)
         per[name] = {"steps": res.steps, "at_equilibrium": res.at_equilibrium, "counted_inverted": res.inverted,
                      "unguarded_with_a_corner_sign_flip": int((flipped & unguarded).sum()),
-                     "of_them_invalid_at_rest": int((flipped & ~valid).sum()),
-                     "of_them_lip_cut": int((flipped & valid & ~guarded).sum()),
                      "all_elements_with_a_corner_sign_flip": int(flipped.sum()),
                      # positive is not the same as sound: how far the barrier lets a corner be squeezed
                      "min_corner_volume_ratio": round(float((v / v0).min()), 5),
