@@ -95,7 +95,7 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
                         shape=(len(res.full_mesh.vertices), len(f)))
     assert connected_components(inc @ inc.T, directed=False)[0] == 1
     assert acc["filled_patches_outside_nostrils"]["rms_mm"] <= 0.4
-    assert acc["filled_patches_all"]["rms_mm"] <= 0.45  # incl. nostril openings (cavities in the truth)
+    assert acc["filled_patches_all"]["rms_mm"] <= 0.4  # incl. nostril openings (cavities in the truth)
 
 
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

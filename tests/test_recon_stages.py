@@ -13,7 +13,13 @@ from pipeline.face_model import FaceModel
 from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
 from pipeline.gltf import build_glb
 from pipeline.recon import cache
-from pipeline.recon.edit import boundary_components, close_small_loops, drop_small_components, fair_fill
+from pipeline.recon.edit import (
+    boundary_components,
+    close_small_loops,
+    drop_small_components,
+    fair_fill,
+    rim_quadrics,
+)
 from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes
 from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
@@ -191,6 +197,25 @@ def test_fair_fill_follows_curvature() -> None:
     hole = x * x + y * y < 12**2
     filled = fair_fill(np.where(hole, np.nan, r), hole)
     assert np.abs(filled[hole] - r[hole]).max() < 0.05
+
+
+def test_fair_fill_tension_keeps_quadrics_and_damps_rim_noise() -> None:
+    """The membrane term acts relative to the rim's quadric: a hole in a curved bowl is still filled
+    exactly, while the slope noise of a noisy rim (σ 0.1 mm) is carried less far into the hole."""
+    y, x = np.mgrid[-40:41, -40:41].astype(float)
+    r = 100.0 + 0.01 * (x * x + 2 * y * y)
+    hole = x * x + y * y < 15**2
+    tension = 1.0 / 9.0  # EditConfig.tension_mm = 3 at a 1 mm grid
+    assert np.abs(fair_fill(np.where(hole, np.nan, r), hole, tension=tension)[hole] - r[hole]).max() < 1e-3
+    # a plain membrane would flatten the bowl by millimetres: the quadric base is what keeps it
+    assert np.abs(rim_quadrics(np.where(hole, np.nan, r), hole)[hole] - r[hole]).max() < 1e-6
+    err: dict[float, list[float]] = {0.0: [], tension: []}
+    for seed in range(5):
+        noisy = r + np.random.default_rng(seed).normal(0.0, 0.1, r.shape)
+        for t in err:
+            f = fair_fill(np.where(hole, np.nan, noisy), hole, tension=t)
+            err[t].append(float(np.sqrt(np.mean((f[hole] - r[hole]) ** 2))))
+    assert np.mean(err[tension]) < 0.85 * np.mean(err[0.0]), err
 
 
 def test_grid_mesh_and_small_loops() -> None:

@@ -5,10 +5,12 @@
 - every hole not connected to the outside is filled by growing the mesh into it cell by cell
   (grid triangles in the (φ, ψ) domain, so no new triangle can overlap another there; each new
   triangle is also checked in 3-D to face outwards) and the new radii are faired by minimising the
-  squared Laplacian (thin-plate energy) with the measured ring around the hole held fixed, so
-  a patch continues the surrounding curvature. Cells the merge left out for too little confidence
-  (``SphereGrid.weak_radius``) are unknowns of the patch too, but held to their fused radius by a
-  data term weighted by their confidence: the patch follows weak evidence and smooths its noise.
+  squared Laplacian (thin-plate energy) plus a weak membrane term (tension on the departure from
+  the rim's quadric) with the measured ring around the hole held fixed, so a patch continues the
+  surrounding curvature near its rim but does not carry the rim's slope (and its noise) far into a
+  large hole. Cells the merge left out for too little confidence (``SphereGrid.weak_radius``) are
+  unknowns of the patch too, but held to their fused radius by a data term weighted by their
+  confidence: the patch follows weak evidence and smooths its noise.
 """
 
 from __future__ import annotations
@@ -31,13 +33,20 @@ F64 = NDArray[np.float64]
 class EditConfig:
     """min_island_mm2: components smaller than this area are removed; gap_mm: gaps up to about twice
     this wide are bridged; max_hole_mm2: larger holes are reported but still filled; fair_order:
-    2 = thin plate, 3 = Σ|∇Δr|² (measured worse); weak_data_weight: data-term weight per unit of
+    2 = thin plate, 3 = Σ|∇Δr|² (measured worse); tension_mm: length beyond which a patch relaxes
+    to a membrane (0 = none); weak_data_weight: data-term weight per unit of
     summed confidence for weak cells inside a hole (0 = ignore them)."""
 
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
+    # tension length ℓ (mm): energy Σ(Δr)² + (h/ℓ)² Σ|∇r|² at grid step h. The thin plate alone keeps
+    # the rim's slope across the whole hole (clamped to the neck's slope it dipped 2.4 mm below the
+    # unobserved chin-neck crease); the membrane term bends a patch back to the rim's level beyond
+    # about ℓ from it. Measured on subjects 1-7 (docs/reconstruction.md): 1.8-4.5 mm about equal,
+    # 0 (pure thin plate) worst; a pure membrane loses the curvature near the rim
+    tension_mm: float = 3.0
     # × summed confidence: how firmly a patch follows weak measurements. Measured on subjects 1-7
     # (docs/reconstruction.md): a firm hold (100, i.e. 10-25 per weak cell against the fairing's
     # O(10) terms) beats a loose one (3): weak cells are 0.17-0.19 mm RMS from the truth, the
@@ -57,13 +66,68 @@ def _disk(radius: int) -> NDArray[np.bool_]:
     return np.asarray(x * x + y * y <= radius * radius)
 
 
+def _edge_differences(unknown: NDArray[np.bool_], domain: NDArray[np.bool_]) -> sp.csr_matrix:
+    """Rows r_b − r_a for the 4-neighbour grid edges (a, b) inside ``domain`` touching an unknown cell
+    (flat cell indices, shape (edges, H·W))."""
+    h, w = unknown.shape
+    a_idx, b_idx = [], []
+    for dv, du in ((0, 1), (1, 0)):
+        touch = unknown[:h - dv, :w - du] | unknown[dv:, du:]
+        inside = domain[:h - dv, :w - du] & domain[dv:, du:]
+        i, j = np.nonzero(touch & inside)
+        a_idx.append(i * w + j)
+        b_idx.append((i + dv) * w + (j + du))
+    a, b = np.concatenate(a_idx), np.concatenate(b_idx)
+    rows = np.arange(len(a))
+    return sp.csr_matrix((np.concatenate([-np.ones(len(a)), np.ones(len(b))]),
+                          (np.concatenate([rows, rows]), np.concatenate([a, b]))), shape=(len(a), h * w))
+
+
+def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | None = None, ring: int = 3) -> F64:
+    """Per connected region of ``unknown`` cells, the least-squares quadric r(row, col) through the
+    known cells within ``ring`` cells of it and its own cells' finite ``soft_radius`` (weak data),
+    evaluated on the region and one ring around it (mm; NaN elsewhere and where fewer than 12
+    cells determine it). The base a patch's tension pulls its slopes towards: a hole on any
+    quadric is then filled exactly, however strong the tension."""
+    h, w = radius.shape
+    known = np.isfinite(radius) & ~unknown
+    vals = np.where(known, radius, np.nan)
+    if soft_radius is not None:
+        vals = np.where(unknown & np.isfinite(soft_radius), soft_radius, vals)
+    base = np.full((h, w), np.nan)
+    lab, _ = ndimage.label(unknown)
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        if sl is None:
+            continue
+        win = tuple(slice(max(x.start - ring, 0), x.stop + ring) for x in sl)
+        region = lab[win] == k
+        fit = ndimage.binary_dilation(region, iterations=ring) & known[win]
+        fit |= region & np.isfinite(vals[win])
+        zone = ndimage.binary_dilation(region)
+        if fit.sum() < 12:
+            continue
+        v, u = np.nonzero(fit)
+        v0, u0 = v.mean(), u.mean()
+
+        def terms(vv: NDArray[np.int64], uu: NDArray[np.int64], v0: float = v0, u0: float = u0) -> F64:
+            a, b = vv - v0, uu - u0
+            return np.stack([np.ones(len(a)), a, b, a * a, a * b, b * b], axis=1)
+
+        coef = np.linalg.lstsq(terms(v, u), vals[win][fit], rcond=None)[0]
+        zv, zu = np.nonzero(zone)
+        base[win][zv, zu] = terms(zv, zu) @ coef
+    return base
+
+
 def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radius: F64 | None = None,
-              soft_weight: F64 | None = None) -> F64:
-    """Fill ``unknown`` cells of ``radius`` minimising the discrete fairing energy with all other
+              soft_weight: F64 | None = None, tension: float = 0.0) -> F64:
+    """Fill ``unknown`` cells of ``radius`` (mm) minimising the discrete fairing energy with all other
     finite cells fixed: order 2 = Σ(Δr)² (thin plate, 5-point Laplacian), order 3 = Σ|∇Δr|² (a patch
-    whose curvature also continues the rim's). Unknown cells with a finite ``soft_radius`` add
-    soft_weight · (r − soft_radius)² (weak measurements the patch leans on). Returns a copy; unknown
-    cells with no finite neighbourhood stay NaN."""
+    whose curvature also continues the rim's), plus ``tension`` · Σ|∇(r − q)|² over the grid edges
+    that touch an unknown cell, q the hole's rim quadric (``rim_quadrics``; a membrane term, in
+    cells: 1/√tension is its length in cells). Unknown
+    cells with a finite ``soft_radius`` add soft_weight · (r − soft_radius)² (weak measurements the
+    patch leans on). Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
     out = radius.copy()
     if not unknown.any():
         return out
@@ -104,9 +168,18 @@ def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radi
         E = (D @ lap).tocsr()
     else:
         raise ValueError(f"fairing order must be 2 or 3, got {order}")
+    target = np.zeros(E.shape[0])
+    if tension > 0:
+        # the membrane acts on the departure from the rim's quadric, so it damps the rim's noise and
+        # slope far into a hole without flattening the curvature the rim shows
+        D = _edge_differences(unknown, domain)
+        base = rim_quadrics(radius, unknown, soft_radius).ravel()
+        both = (abs(D) @ np.isfinite(base).astype(np.float64)) == 2
+        E = sp.vstack([E, np.sqrt(tension) * D]).tocsr()
+        target = np.concatenate([target, np.sqrt(tension) * np.where(both, D @ np.nan_to_num(base), 0.0)])
     uflat = np.flatnonzero(unknown)
     Eu = E[:, uflat]
-    rhs = -(E @ np.where(known, radius, 0.0).ravel())
+    rhs = target - E @ np.where(known, radius, 0.0).ravel()
     b = Eu.T @ rhs
     diag = np.full(len(uflat), 1e-9)
     if soft_radius is not None and soft_weight is not None:
@@ -149,7 +222,8 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
         touching = np.unique(lab_b[kept])
         border &= np.isin(lab_b, touching[touching > 0])
     soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
-    r = fair_fill(r, new | border, config.fair_order, grid.weak_radius, soft_w)
+    tension = (spacing_mm / config.tension_mm) ** 2 if config.tension_mm > 0 else 0.0
+    r = fair_fill(r, new | border, config.fair_order, grid.weak_radius, soft_w, tension)
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
