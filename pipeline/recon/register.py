@@ -294,22 +294,37 @@ def turntable_prior(config: RegistrationConfig) -> F64:
 
 
 def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDArray[np.bool_]:
-    """Landmarks consistent (within tol_mm) with the best rigid fit of any three of them (all triplets)."""
+    """Landmarks consistent (within tol_mm) with the best rigid fit of any three of them (all triplets).
+
+    Best: most inliers, then the least truncated squared error; the first such triplet in
+    lexicographic order. Vectorised over triplets: 40 landmarks are 9,880 of them."""
     n = len(src)
-    best = np.ones(n, dtype=bool)
     if n <= min_count:
-        return best
-    best_score = (-1, 0.0)
-    for i, j, k in combinations(range(n), 3):
-        sel = [i, j, k]
-        sv = np.linalg.svd(dst[sel] - dst[sel].mean(0), compute_uv=False)
-        if sv[0] <= 1e-9 or sv[1] / sv[0] < 0.1:
-            continue  # a near-collinear triplet fixes no rotation about its line
-        e = np.linalg.norm(apply(kabsch(src[sel], dst[sel]), src) - dst, axis=1)
-        inl = e < tol_mm
-        score = (int(inl.sum()), -float(np.sum(np.minimum(e, tol_mm) ** 2)))
-        if score > best_score:
-            best_score, best = score, inl
+        return np.ones(n, dtype=bool)
+    tri = np.array(list(combinations(range(n), 3)), dtype=np.int64)
+    best_key: tuple[int, float] = (-1, 0.0)
+    best = np.ones(n, dtype=bool)
+    for lo in range(0, len(tri), 4096):
+        t = tri[lo:lo + 4096]
+        S, D = src[t], dst[t]                                   # (T, 3, 3): three points each
+        cs, cd = S.mean(1, keepdims=True), D.mean(1, keepdims=True)
+        sv = np.linalg.svd(D - cd, compute_uv=False)
+        # a near-collinear triplet fixes no rotation about its line
+        ok = (sv[:, 0] > 1e-9) & (sv[:, 1] > 0.1 * sv[:, 0])
+        U, _, Vt = np.linalg.svd(np.swapaxes(S - cs, 1, 2) @ (D - cd))
+        V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
+        sign = np.sign(np.linalg.det(V @ Ut))
+        diag = np.stack([np.ones_like(sign), np.ones_like(sign), sign], axis=1)
+        R = V @ (diag[:, :, None] * np.eye(3)) @ Ut                # Kabsch, no reflection
+        moved = np.einsum("tij,nj->tni", R, src) + (cd - np.einsum("tij,tkj->tki", R, cs))
+        e = np.linalg.norm(moved - dst[None], axis=2)           # (T, n)
+        count = np.where(ok, (e < tol_mm).sum(1), -1)
+        sse = np.sum(np.minimum(e, tol_mm) ** 2, axis=1)
+        top = count == count.max()
+        k = int(np.flatnonzero(top)[np.argmin(sse[top])])
+        key = (int(count[k]), -float(sse[k]))
+        if count[k] >= 0 and key > best_key:
+            best_key, best = key, e[k] < tol_mm
     return best if best.sum() >= min_count else np.ones(n, dtype=bool)
 
 
