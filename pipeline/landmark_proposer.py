@@ -12,8 +12,13 @@ intrinsics, turntable axis and the view's table angle, so the same rules hold fo
   along the model X direction;
 - mouth corners and lip midpoints: the ends and the top/bottom of the lip-coloured region;
 - inner brow ends: the medial end of the dark band above each eye;
-- nasion, glabella, chin (little relief of their own in a range image): placed on the
-  midline from the pupils and the lower lip by adult anthropometry, with low confidence.
+- crista philtri: the top of the lip region beside the midline (Cupid's bow peaks);
+- sublabiale: the floor of the labiomental fold on the midline profile below the lower lip;
+- nasion, glabella, chin, orbitale (little relief of their own in a range image): placed from
+  the pupils and the lower lip by adult anthropometry, with low confidence.
+
+The other landmarks (pipeline.landmarks: forehead, lateral orbit, cheek and jaw points, alar
+base, ears) are left to the operator.
 
 Outputs are RGB pixel coordinates (u, v) with a confidence in [0, 1] (docs/frames.md).
 """
@@ -44,6 +49,10 @@ EYE_Y = (18.0, 52.0)
 MOUTH_X = 40.0
 MOUTH_Y = (-55.0, -22.0)
 BROW_X = (4.0, 55.0)
+CPH_X_MM = (4.0, 6.0)            # philtral columns' distance from the midline
+# below labrale inferius (mm): the lower lip's own front above the first, the chin between the others
+SUBLABIALE_REACH_MM = (4.0, 10.0, 30.0)
+ORBITALE_BELOW_PUPIL_MM = 11.0
 
 
 @dataclass(frozen=True)
@@ -158,12 +167,60 @@ def _midline_at(f: _Face, y: float) -> tuple[float, float] | None:
     return _rgb_px((float(iu), float(iv)))
 
 
+def _surface_at(f: _Face, x: float, y: float) -> tuple[float, float] | None:
+    """RGB pixel of the face point nearest to model (x, y) (mm from the nose tip), within 2 mm."""
+    m = _band(f, (x - 2.0, x + 2.0), (y - 2.0, y + 2.0))
+    if not m.any():
+        return None
+    err = np.where(m, np.hypot(f.d[:, :, 0] - x, f.d[:, :, 1] - y), np.inf)
+    iv, iu = np.unravel_index(int(np.argmin(err)), err.shape)
+    return _rgb_px((float(iu), float(iv)))
+
+
+def _model_xy(f: _Face, p: Proposal) -> tuple[float, float] | None:
+    """Model-frame (x, y) (mm from the nose tip) of the surface around an RGB pixel."""
+    iu, iv = int(round((p.u - 0.5) / 2.0)), int(round((p.v - 0.5) / 2.0))
+    patch = f.d[max(iv - 2, 0):iv + 3, max(iu - 2, 0):iu + 3, :2].reshape(-1, 2)
+    patch = patch[np.isfinite(patch).all(axis=1)]
+    return (float(np.median(patch[:, 0])), float(np.median(patch[:, 1]))) if len(patch) else None
+
+
+def _sublabiale(f: _Face, out: dict[str, Proposal]) -> None:
+    """Sublabiale: the midline profile point deepest behind the chord from the lower lip to the
+    chin's most protruding point (the labiomental fold's floor)."""
+    if "lower_lip_mid" not in out:
+        return
+    y_li = _model_y(f, out["lower_lip_mid"])
+    if not np.isfinite(y_li):
+        return
+    m = _band(f, (-PROFILE_HALF_WIDTH_MM / 2, PROFILE_HALF_WIDTH_MM / 2), (y_li - SUBLABIALE_REACH_MM[2], y_li))
+    if m.sum() < 10:
+        return
+    vs, us = np.nonzero(m)
+    y, z = f.d[vs, us, 1], f.d[vs, us, 2]
+    # the lower lip's own front and the chin (pogonion): the most protruding points above and below
+    lip, chin = y > y_li - SUBLABIALE_REACH_MM[0], y < y_li - SUBLABIALE_REACH_MM[1]
+    if not lip.any() or not chin.any():
+        return
+    a, b = int(np.argmax(np.where(lip, z, -np.inf))), int(np.argmax(np.where(chin, z, -np.inf)))
+    if y[a] - y[b] < 6.0:
+        return
+    t = np.clip((y - y[b]) / (y[a] - y[b]), 0.0, 1.0)
+    depth = z[b] + t * (z[a] - z[b]) - z
+    inner = (y < y[a] - 2.0) & (y > y[b] + 3.0)   # off the lip's and the chin's own slopes
+    ys = np.sort(np.concatenate([[y[b], y[a]], y[(y > y[b]) & (y < y[a])]]))
+    if not inner.any() or depth[inner].max() < 1.0 or np.diff(ys).max() > 4.0:
+        return  # no fold between lip and chin, or the profile there is not seen
+    k = int(np.flatnonzero(inner)[np.argmax(depth[inner])])
+    out["sublabiale"] = Proposal(*_rgb_px((float(us[k]), float(vs[k]))), round(min(0.6, depth[k] / 5.0), 3))
+
+
 def _priors(f: _Face, out: dict[str, Proposal]) -> None:
     """Midline points with little relief of their own, placed from found features by anthropometry.
 
     The nasion lies about 9 mm above the pupil line and the glabella about 6 mm above that;
-    the pogonion about 11 mm below the lower-lip midpoint (adult means, Farkas 1994). Their
-    confidence is low: the operator should check them.
+    the pogonion about 11 mm below the lower-lip midpoint; each orbitale about 11 mm below its
+    pupil (adult means, Farkas 1994). Their confidence is low: the operator should check them.
     """
     ys = [_model_y(f, out[n]) for n in ("right_pupil", "left_pupil") if n in out]
     ys = [y for y in ys if np.isfinite(y)]
@@ -173,6 +230,14 @@ def _priors(f: _Face, out: dict[str, Proposal]) -> None:
             uv = _midline_at(f, y_eye + dy)
             if uv is not None:
                 out[name] = Proposal(uv[0], uv[1], 0.35)
+    for side in ("right", "left"):
+        pupil = out.get(f"{side}_pupil")
+        xy = _model_xy(f, pupil) if pupil is not None else None
+        if xy is not None:
+            # orbitale: the infraorbital rim about 11 mm below the pupil centre
+            uv = _surface_at(f, xy[0], xy[1] - ORBITALE_BELOW_PUPIL_MM)
+            if uv is not None:
+                out[f"{side}_orbitale"] = Proposal(uv[0], uv[1], 0.3)
     if "lower_lip_mid" in out:
         y_lip = _model_y(f, out["lower_lip_mid"])
         uv = _midline_at(f, y_lip - 11.0) if np.isfinite(y_lip) else None
@@ -302,6 +367,15 @@ def _mouth(f: _Face, lab: F64, skin_a: float, skin_L: float, out: dict[str, Prop
         top, bottom = int(np.argmax(up)), int(np.argmin(up))
         out["upper_lip_mid"] = Proposal(float(us[top]), float(vs[top]), conf * 0.8)
         out["lower_lip_mid"] = Proposal(float(us[bottom]), float(vs[bottom]), conf * 0.8)
+    # Crista philtri: where each philtral column meets the upper vermilion border (the top of the
+    # lips at |x| ≈ 5 mm), one pixel above the border.
+    for side, (x0, x1) in (("right", (-CPH_X_MM[1], -CPH_X_MM[0])), ("left", CPH_X_MM)):
+        vs, us = np.nonzero(lips & _upsample(_band(f, (x0, x1), MOUTH_Y, f.cover)))
+        if len(us) >= 3:
+            up = us * f.y_dir_rgb[0] + vs * f.y_dir_rgb[1]
+            k = int(np.argmax(up))
+            out[f"{side}_crista_philtri"] = Proposal(float(us[k] + f.y_dir_rgb[0]), float(vs[k] + f.y_dir_rgb[1]),
+                                                     round(conf * 0.7, 3))
 
 
 def propose_landmarks(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], K: Intrinsics,
@@ -328,6 +402,7 @@ def propose_landmarks(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], K:
     _eyes(f, rgb, lab, skin_L, out)
     _brows(f, lab, skin_L, out)
     _mouth(f, lab, skin_a, skin_L, out)
+    _sublabiale(f, out)
     _priors(f, out)
     if abs(table_angle_deg) > SIDE_VIEW_DEG:
         # In a side view the far eye's outer corner, mouth corner and brow end are behind the

@@ -34,6 +34,44 @@ LANDMARKS: dict[str, str] = {
     "left_cheekbone": "zygion region, most prominent point of the left cheekbone",
     "right_tragus": "tragion, notch above the right ear's tragus",
     "left_tragus": "tragion, notch above the left ear's tragus",
+    # Further standard soft-tissue landmarks (Farkas 1994), on skin the laser returns, spread over
+    # forehead, orbits, nose base, lips and chin: a 45-degree view shares about 19 of the 26 above
+    # with the front view, too few for sub-half-degree landmark registration at 1 mm noise.
+    "metopion": "metopion, midline point of the forehead between the frontal eminences",
+    "right_frontotemporale": "frontotemporale, most medial point of the right temporal crest on the forehead",
+    "left_frontotemporale": "frontotemporale, most medial point of the left temporal crest on the forehead",
+    "right_superciliare": "superciliare, highest point of the upper border of the right eyebrow's middle",
+    "left_superciliare": "superciliare, highest point of the upper border of the left eyebrow's middle",
+    "right_orbitale_superius": "orbitale superius, highest point of the lower border of the right eyebrow (upper orbit margin)",
+    "left_orbitale_superius": "orbitale superius, highest point of the lower border of the left eyebrow (upper orbit margin)",
+    "right_maxillofrontale": "maxillofrontale, base of the nasal root beside the right inner eye corner",
+    "left_maxillofrontale": "maxillofrontale, base of the nasal root beside the left inner eye corner",
+    "right_orbitale": "orbitale, lowest point of the lower margin of the right orbit",
+    "left_orbitale": "orbitale, lowest point of the lower margin of the left orbit",
+    "right_alar_curvature": "alar curvature point, most posterolateral point of the right alar base's curve",
+    "left_alar_curvature": "alar curvature point, most posterolateral point of the left alar base's curve",
+    "right_subalare": "subalare, lower end of the right alar base where it meets the upper lip",
+    "left_subalare": "subalare, lower end of the left alar base where it meets the upper lip",
+    "right_crista_philtri": "crista philtri, right philtral column just above the vermilion border",
+    "left_crista_philtri": "crista philtri, left philtral column just above the vermilion border",
+    "sublabiale": "sublabiale, deepest midline point of the labiomental fold, below the lower lip",
+    "gnathion": "soft-tissue gnathion, midline chin point midway between pogonion and menton",
+    # Craniofacial tissue-depth landmarks (Rhine & Campbell 1980; Stephan's T-Table), on the lateral
+    # forehead, cheeks and jaw the front view sees: the width that fixes rotation about the vertical.
+    "right_frontal_eminence": "frontal eminence, most prominent point of the right frontal boss",
+    "left_frontal_eminence": "frontal eminence, most prominent point of the left frontal boss",
+    "right_lateral_orbit": "lateral orbit, right lateral orbital rim beside the outer eye corner",
+    "left_lateral_orbit": "lateral orbit, left lateral orbital rim beside the outer eye corner",
+    "right_inferior_malar": "inferior malar, lower border of the right cheekbone below its prominence",
+    "left_inferior_malar": "inferior malar, lower border of the left cheekbone below its prominence",
+    "right_supra_m2": "supra-M2, right cheek over the upper second molar",
+    "left_supra_m2": "supra-M2, left cheek over the upper second molar",
+    "right_occlusal_line": "occlusal line, right cheek at the level of the bite, lateral to the mouth",
+    "left_occlusal_line": "occlusal line, left cheek at the level of the bite, lateral to the mouth",
+    "right_sub_m2": "sub-M2, right mandible body below the lower second molar",
+    "left_sub_m2": "sub-M2, left mandible body below the lower second molar",
+    "right_gonion": "gonion, most lateral point of the right mandibular angle",
+    "left_gonion": "gonion, most lateral point of the left mandibular angle",
 }
 
 MIRROR: dict[str, str] = {

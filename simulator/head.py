@@ -600,6 +600,45 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
     # Menton: lowest point of the chin, found by a ray upwards just behind the chin front.
     z_chin = float(ray_mesh(np.array([0.0, lay.chin_y, 400.0]), back, v, faces)[0][2])
     pts["menton"] = (np.array([0.0, -400.0, z_chin - 12.0]), np.array([0.0, 1.0, 0.0]))
+    # Gnathion: where the bisector of the pogonion-menton corner meets the chin (ray from front-below).
+    pog = ray_mesh(np.array([0.0, lay.chin_y + 2.0, 400.0]), back, v, faces)[0]
+    men = ray_mesh(*pts["menton"], v, faces)[0]
+    up_back = np.array([0.0, 1.0, -1.0]) / np.sqrt(2.0)
+    pts["gnathion"] = (0.5 * (pog + men) - 200.0 * up_back, up_back)
+    front("metopion", 0.0, lay.brow_y + 28.0)
+    front("sublabiale", 0.0, lay.lower_lip_y - 9.0)          # the labiomental fold's centre line
+    # Alar base: the groove around each ala (centre and radii as in _nose), posterolateral and lowest ends.
+    ala_cx, ala_cy, ala_r = lay.alar_x - 5.5, lay.subnasale_y + 5.0, 6.5 * 1.08
+    for side, nm in ((0, "right"), (1, "left")):
+        sx = -1.0 if side == 0 else 1.0
+        dx = -0.3 * lay.asym if side == 0 else 0.0
+        dy = -0.5 * lay.asym if side == 0 else 0.0
+        px, py = lay.pupil[side]
+        front(f"{nm}_frontotemporale", sx * 0.4 * p.face_width + dx, lay.brow_y + 12.0 + dy)
+        # upper and lower borders of the brow band at its middle (simulator.albedo.brow_mask at t = 0.5)
+        brow_mid_x, brow_mid_y = sx * 0.5 * (lay.brow_x[0] + lay.brow_x[1]) + dx, lay.brow_y + 3.0 * np.sin(np.pi * 0.5 ** 0.8) + dy
+        front(f"{nm}_superciliare", brow_mid_x, brow_mid_y + 2.3)
+        front(f"{nm}_orbitale_superius", brow_mid_x, brow_mid_y - 2.3)
+        (ix, iy) = lay.eye_inner[side]
+        front(f"{nm}_maxillofrontale", ix - sx * 6.0, iy + 3.0)
+        front(f"{nm}_orbitale", px, py - 11.0)
+        for name, ang in (("alar_curvature", 35.0), ("subalare", 65.0)):
+            a = np.radians(ang)
+            front(f"{nm}_{name}", sx * (ala_cx + ala_r * np.cos(a)), ala_cy - 0.8 * ala_r * np.sin(a))
+        # the philtral column meets the vermilion at the peak of the Cupid's bow (|x| = 5 mm, ~0.7 mm
+        # above labrale superius): 0.8 mm above that
+        front(f"{nm}_crista_philtri", sx * 5.0, lay.upper_lip_y + 1.5)
+        # Tissue-depth points over the frontal boss, the malar and the cheek/jaw lateral to the mouth.
+        front(f"{nm}_frontal_eminence", sx * 28.0 + dx, lay.brow_y + 27.0 + dy)
+        ox, oy = lay.eye_outer[side]
+        front(f"{nm}_lateral_orbit", ox + sx * 7.0, oy + 1.0)
+        front(f"{nm}_inferior_malar", sx * (lay.cheekbone_xy[0] - 4.0), lay.cheekbone_xy[1] - 14.0)
+        front(f"{nm}_supra_m2", sx * (lay.mouth_half + 14.0), lay.subnasale_y - 6.0)
+        front(f"{nm}_occlusal_line", sx * (lay.mouth_half + 16.0), lay.mouth_y)
+        front(f"{nm}_sub_m2", sx * (lay.mouth_half + 12.0), lay.lower_lip_y - 12.0)
+        # Gonion: the jaw's lateral surface at the mandibular angle, below and a little in front of tragion.
+        pts[f"{nm}_gonion"] = (np.array([sx * 400.0, lay.menton_y + 0.3 * p.face_height, 8.0]),
+                               np.array([-sx, 0.0, 0.0]))
     out: dict[str, F64] = {}
     tri: dict[str, int] = {}
     for name in LANDMARKS:

@@ -5,7 +5,10 @@ two virtual subjects × the three default views, for every landmark visible in a
 
     nose tip ≤ 5, pupils ≤ 2, upper lip ≤ 5, lower lip / subnasale ≤ 9, nasion / glabella ≤ 7,
     mouth corners ≤ 18 (median ≤ 4), eye corners ≤ 16 (median ≤ 10), chin ≤ 22 (placed by
-    anthropometry). tests/benchmarks/bench_landmark_proposer.py reports the full distribution.
+    anthropometry), crista philtri ≤ 6, sublabiale ≤ 6 (only where the labiomental fold is seen),
+    orbitale ≤ 4 (placed 11 mm below the pupil, the simulator's own rule: this checks the placement
+    through the range geometry, not the anatomy). tests/benchmarks/bench_landmark_proposer.py
+    reports the full distribution.
 """
 
 from __future__ import annotations
@@ -19,7 +22,9 @@ from simulator.world import SimWorld
 MAX_PX = {"nose_tip": 5.0, "right_pupil": 2.0, "left_pupil": 2.0, "upper_lip_mid": 5.0, "lower_lip_mid": 9.0,
           "subnasale": 9.0, "nasion": 7.0, "glabella": 7.0, "right_mouth_corner": 18.0, "left_mouth_corner": 18.0,
           "right_eye_inner": 16.0, "right_eye_outer": 16.0, "left_eye_inner": 16.0, "left_eye_outer": 16.0,
-          "chin": 22.0, "right_brow_inner": 26.0, "left_brow_inner": 26.0}
+          "chin": 22.0, "right_brow_inner": 26.0, "left_brow_inner": 26.0,
+          "right_crista_philtri": 6.0, "left_crista_philtri": 6.0, "sublabiale": 6.0,
+          "right_orbitale": 4.0, "left_orbitale": 4.0}
 ALWAYS = ("nose_tip", "subnasale", "upper_lip_mid", "lower_lip_mid")
 
 
@@ -46,7 +51,8 @@ def test_proposals_are_within_the_stated_error(views: list) -> None:
         for name in ALWAYS:
             assert name in props, f"{name} not proposed at {angle:+.0f}°"
         if angle == 0.0:
-            assert {"right_pupil", "left_pupil", "right_mouth_corner", "left_mouth_corner"} <= set(props)
+            assert {"right_pupil", "left_pupil", "right_mouth_corner", "left_mouth_corner", "right_crista_philtri",
+                    "left_crista_philtri", "right_orbitale", "left_orbitale", "sublabiale"} <= set(props)
         for name, p in props.items():
             assert visible.get(name), f"{name} proposed at {angle:+.0f}° but hidden there"
             assert 0.0 <= p.confidence <= 1.0

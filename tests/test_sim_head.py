@@ -69,6 +69,51 @@ def test_every_landmark_lies_on_the_mesh_in_anatomical_order(head: HeadModel) ->
     assert abs(lm["right_alar"][0] - lm["left_alar"][0]) == pytest.approx(head.identity.nose_width, abs=3)
 
 
+def test_added_anthropometric_landmarks_sit_where_their_definitions_put_them(head: HeadModel) -> None:
+    lm = head.landmarks
+    for nm, sx in (("right", -1.0), ("left", 1.0)):
+        def x(name: str) -> float:
+            return float(sx * lm[f"{nm}_{name}"][0])   # distance from the midline on its own side
+        # every bilateral landmark lies on its own side of the face
+        for name in LANDMARKS:
+            if name.startswith(nm + "_"):
+                assert sx * lm[name][0] > 2.0, name
+        # alar base: subalare below and medial of the alar curvature point, both below alare
+        assert lm[f"{nm}_subalare"][1] < lm[f"{nm}_alar_curvature"][1] < lm[f"{nm}_alar"][1]
+        assert x("subalare") < x("alar_curvature") <= x("alar") + 1.0
+        assert lm["subnasale"][1] - 3 < lm[f"{nm}_subalare"][1] < lm["subnasale"][1] + 3
+        # philtral column: beside the midline, just above labrale superius, below subnasale
+        assert 3.0 < x("crista_philtri") < 7.0
+        assert lm["upper_lip_mid"][1] < lm[f"{nm}_crista_philtri"][1] < lm["subnasale"][1]
+        # orbit: orbitale below the pupil, orbitale superius and superciliare above it on the brow
+        pupil = lm[f"{nm}_pupil"]
+        assert abs(x("orbitale") - sx * pupil[0]) < 1.0 and 8.0 < pupil[1] - lm[f"{nm}_orbitale"][1] < 14.0
+        assert lm[f"{nm}_eye_inner"][1] < lm[f"{nm}_orbitale_superius"][1] < lm[f"{nm}_superciliare"][1] \
+            < lm["metopion"][1]
+        assert x("maxillofrontale") < x("eye_inner") and lm[f"{nm}_maxillofrontale"][1] > lm[f"{nm}_eye_inner"][1]
+        assert x("lateral_orbit") > x("eye_outer") and lm[f"{nm}_lateral_orbit"][2] < lm[f"{nm}_eye_outer"][2] + 3
+        # forehead: frontal eminence medial of frontotemporale, both above the brows
+        assert 15.0 < x("frontal_eminence") < x("frontotemporale") < 70.0
+        assert min(lm[f"{nm}_frontal_eminence"][1], lm[f"{nm}_frontotemporale"][1]) > lm[f"{nm}_brow_outer"][1]
+        # cheek and jaw: lateral to the mouth corner, from the malar down to the mandible body
+        assert lm[f"{nm}_inferior_malar"][1] < lm[f"{nm}_cheekbone"][1]
+        for name in ("supra_m2", "occlusal_line", "sub_m2"):
+            assert x(name) > x("mouth_corner") + 5.0, name
+        assert lm[f"{nm}_supra_m2"][1] > lm[f"{nm}_occlusal_line"][1] > lm[f"{nm}_sub_m2"][1] > lm["menton"][1]
+        # gonion: on the side of the jaw, the widest point of the lower face, behind the face
+        assert x("gonion") > max(x("mouth_corner"), x("sub_m2")) + 5.0
+        assert lm[f"{nm}_gonion"][2] < lm[f"{nm}_cheekbone"][2] - 20.0
+        assert lm["menton"][1] < lm[f"{nm}_gonion"][1] < lm[f"{nm}_mouth_corner"][1]
+    # midline: the chin from the labiomental fold down, and the forehead above the glabella
+    assert lm["lower_lip_mid"][1] > lm["sublabiale"][1] > lm["chin"][1] > lm["gnathion"][1] > lm["menton"][1]
+    li, sl, pg = lm["lower_lip_mid"], lm["sublabiale"], lm["chin"]
+    assert sl[2] < li[2] + (pg[2] - li[2]) * (sl[1] - li[1]) / (pg[1] - li[1])   # the fold is a concavity
+    assert lm["menton"][2] < lm["gnathion"][2] < lm["chin"][2]
+    assert lm["metopion"][1] > lm["glabella"][1] + 20.0
+    for name in ("metopion", "sublabiale", "gnathion"):
+        assert abs(lm[name][0]) < 1e-6 + 2 * abs(head.layout.asym), name
+
+
 def test_symmetric_variant_is_an_exact_mirror(sym_head: HeadModel) -> None:
     v = sym_head.vertices
     mirrored = v[sym_head.mirror_index] * np.array([-1.0, 1.0, 1.0])
