@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from pipeline.face_model import FaceModel
 from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
@@ -18,6 +19,7 @@ from pipeline.recon.edit import (
     close_small_loops,
     drop_small_components,
     fair_fill,
+    occluding_rim,
     rim_quadrics,
 )
 from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes
@@ -216,6 +218,30 @@ def test_fair_fill_tension_keeps_quadrics_and_damps_rim_noise() -> None:
             f = fair_fill(np.where(hole, np.nan, noisy), hole, tension=t)
             err[t].append(float(np.sqrt(np.mean((f[hole] - r[hole]) ** 2))))
     assert np.mean(err[tension]) < 0.85 * np.mean(err[0.0]), err
+
+
+def test_occluding_rim_lets_a_cavity_patch_drop() -> None:
+    """A small hole below a rim that falls steeply into it (1.5 mm per cell, the nose's underside
+    over a nostril) is filled at the level of its other sides (the cavity floor), not by continuing
+    the falling slope; a larger hole, and a rim falling gently, keep every rim cell."""
+    i = np.arange(40, dtype=float)[:, None] * np.ones((1, 40))
+    r = np.where(i < 10, 100.0 + 1.5 * (10 - i), 100.0)
+    hole = np.zeros_like(r, dtype=bool)
+    hole[10:14, 10:30] = True
+    cut = np.where(hole, np.nan, r)
+    rim = occluding_rim(cut, hole, 1.0, 300)
+    assert rim[9, 10:30].all() and rim.sum() == 20  # only the falling rim above the hole
+    assert not occluding_rim(cut, hole, 1.0, 79).any()  # the hole has 80 cells
+    assert not occluding_rim(cut, hole, 2.0, 300).any()  # a fall of 1.5 mm per cell is below 2
+    plain = fair_fill(cut, hole, tension=1 / 9)
+    released = np.where(rim, r, fair_fill(np.where(rim, np.nan, cut), hole, tension=1 / 9,
+                                          fit_exclude=ndimage.binary_dilation(rim, iterations=3)))
+    # away from the corners (where the truth itself has a crease) the patch lies on the floor; the
+    # thin plate carries the fall 0.58 mm into the hole
+    inner = (slice(10, 14), slice(12, 28))
+    assert np.abs(released[inner] - 100.0).max() < 0.15 < 0.5 < np.abs(plain[inner] - 100.0).max()
+    assert np.sqrt(np.mean((released[hole] - 100.0) ** 2)) < 0.75 * np.sqrt(np.mean((plain[hole] - 100.0) ** 2))
+    assert np.array_equal(released[~hole], r[~hole])
 
 
 def test_grid_mesh_and_small_loops() -> None:

@@ -53,6 +53,13 @@ class EditConfig:
     # thin plate far from the rim is not (it rounds off the chin-neck crease by up to 2.4 mm)
     weak_data_weight: float = 100.0
     weak_border: bool = True  # also fair the weak cells at the outer border (needs weak_data_weight > 0)
+    # occluding rims: a measured rim cell whose radius falls into a small hole by more than this ×
+    # the grid step (45°: the surface turns away from the centre) is the edge of what hides the
+    # hole (a nostril's rim over its cavity), so the patch is not made to continue its falling slope
+    # there; holes above occluding_max_mm2 (the chin's underside, seen too obliquely, not hidden)
+    # keep every rim. Measured on subjects 1-12 (docs/reconstruction.md); 0 = off
+    occluding_slope: float = 1.0
+    occluding_max_mm2: float = 300.0
 
 
 @dataclass
@@ -83,14 +90,18 @@ def _edge_differences(unknown: NDArray[np.bool_], domain: NDArray[np.bool_]) -> 
                           (np.concatenate([rows, rows]), np.concatenate([a, b]))), shape=(len(a), h * w))
 
 
-def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | None = None, ring: int = 3) -> F64:
+def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | None = None, ring: int = 3,
+                 exclude: NDArray[np.bool_] | None = None) -> F64:
     """Per connected region of ``unknown`` cells, the least-squares quadric r(row, col) through the
-    known cells within ``ring`` cells of it and its own cells' finite ``soft_radius`` (weak data),
+    known cells within ``ring`` cells of it (but not in ``exclude``) and its own cells' finite
+    ``soft_radius`` (weak data),
     evaluated on the region and one ring around it (mm; NaN elsewhere and where fewer than 12
     cells determine it). The base a patch's tension pulls its slopes towards: a hole on any
     quadric is then filled exactly, however strong the tension."""
     h, w = radius.shape
     known = np.isfinite(radius) & ~unknown
+    if exclude is not None:
+        known &= ~exclude
     vals = np.where(known, radius, np.nan)
     if soft_radius is not None:
         vals = np.where(unknown & np.isfinite(soft_radius), soft_radius, vals)
@@ -119,13 +130,36 @@ def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | Non
     return base
 
 
+def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_cells: int) -> NDArray[np.bool_]:
+    """Known cells 4-adjacent to a region of ``unknown`` cells of at most ``max_cells`` cells whose
+    radius (mm) falls towards it by more than ``min_fall`` mm per cell (measured from the cell
+    behind them, on the side away from the region)."""
+    h, w = radius.shape
+    known = np.isfinite(radius) & ~unknown
+    out = np.zeros((h, w), dtype=bool)
+    if min_fall <= 0:
+        return out
+    lab, _ = ndimage.label(unknown)
+    small = unknown & (np.bincount(lab.ravel())[lab] <= max_cells)
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        # cell c, its neighbour c + d in the region, c − d behind it (the grid's outer ring is never a rim)
+        c = (slice(1, h - 1), slice(1, w - 1))
+        ahead = (slice(1 + dv, h - 1 + dv), slice(1 + du, w - 1 + du))
+        behind = (slice(1 - dv, h - 1 - dv), slice(1 - du, w - 1 - du))
+        fall = radius[behind] - radius[c]
+        out[c] |= known[c] & small[ahead] & np.isfinite(fall) & (fall > min_fall)
+    return out
+
+
 def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radius: F64 | None = None,
-              soft_weight: F64 | None = None, tension: float = 0.0) -> F64:
+              soft_weight: F64 | None = None, tension: float = 0.0, fit_exclude: NDArray[np.bool_] | None = None
+              ) -> F64:
     """Fill ``unknown`` cells of ``radius`` (mm) minimising the discrete fairing energy with all other
     finite cells fixed: order 2 = Σ(Δr)² (thin plate, 5-point Laplacian), order 3 = Σ|∇Δr|² (a patch
     whose curvature also continues the rim's), plus ``tension`` · Σ|∇(r − q)|² over the grid edges
     that touch an unknown cell, q the hole's rim quadric (``rim_quadrics``; a membrane term, in
-    cells: 1/√tension is its length in cells). Unknown
+    cells: 1/√tension is its length in cells; known cells in ``fit_exclude`` are left out of the
+    quadric). Unknown
     cells with a finite ``soft_radius`` add soft_weight · (r − soft_radius)² (weak measurements the
     patch leans on). Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
     out = radius.copy()
@@ -173,7 +207,7 @@ def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radi
         # the membrane acts on the departure from the rim's quadric, so it damps the rim's noise and
         # slope far into a hole without flattening the curvature the rim shows
         D = _edge_differences(unknown, domain)
-        base = rim_quadrics(radius, unknown, soft_radius).ravel()
+        base = rim_quadrics(radius, unknown, soft_radius, exclude=fit_exclude).ravel()
         both = (abs(D) @ np.isfinite(base).astype(np.float64)) == 2
         E = sp.vstack([E, np.sqrt(tension) * D]).tocsr()
         target = np.concatenate([target, np.sqrt(tension) * np.where(both, D @ np.nan_to_num(base), 0.0)])
@@ -223,7 +257,13 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
         border &= np.isin(lab_b, touching[touching > 0])
     soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
     tension = (spacing_mm / config.tension_mm) ** 2 if config.tension_mm > 0 else 0.0
-    r = fair_fill(r, new | border, config.fair_order, grid.weak_radius, soft_w, tension)
+    occluding = occluding_rim(r, new | border, config.occluding_slope * spacing_mm,
+                              int(config.occluding_max_mm2 / cell_mm2))
+    # the occluding rim cells stay as measured but take no part in the fairing, nor does the slope
+    # behind them in the rim quadric the tension pulls towards
+    behind = ndimage.binary_dilation(occluding, iterations=3)
+    r = np.where(occluding, r, fair_fill(np.where(occluding, np.nan, r), new | border, config.fair_order,
+                                         grid.weak_radius, soft_w, tension, behind))
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
@@ -235,6 +275,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     folded = int(((np.sum(n3 * radial, axis=1) <= 0) & tri_new).sum())
     report: dict[str, object] = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
               "weak_border_cells_faired": int((border & np.isfinite(r)).sum()),
+              "occluding_rim_cells": int(occluding.sum()),
               "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
               "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
               "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),
