@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from pipeline.geometry import apply, homogeneous, rot_y
-from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, target_quadrics
+from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes, target_quadrics
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.register import RegistrationConfig, prepare_icp_view
-from pipeline.recon.spikes import SpikeConfig, edge_samples, reflectance_contrast, remove_spikes
+from pipeline.recon.spikes import SpikeConfig, edge_samples, recheck_beside, reflectance_contrast, remove_spikes
 from tests.test_recon_stages import K, sphere_depth
 
 
@@ -171,3 +171,67 @@ def test_weaker_verdicts_count_at_an_image_edge_beside_a_depth_edge() -> None:
     assert not blind.removed[spikes].any() and not plain.removed[spikes].any()
     assert seen.removed[spikes].all()
     assert not (seen.removed & ~blind.removed & ~spikes).any()
+
+
+def _two_sphere_views(rng: np.random.Generator) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A sphere (r 90 mm at 1000 mm) seen by a front view and one turned 30° about Y: true depth,
+    noisy depths (σ 0.1 mm) and poses (model from scanner)."""
+    z = sphere_depth()
+    zn, poses = {}, {}
+    for name, ang in (("front", 0.0), ("right45", 30.0)):
+        zn[name] = z + rng.normal(0, 0.1, z.shape)
+        T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+            rot_y(ang), np.zeros(3))
+        poses[name] = np.linalg.inv(T_s_m)
+    return z, zn, poses
+
+
+def test_removals_another_view_sees_on_its_surface_are_put_back() -> None:
+    """The spike stage's false alarms (good samples it removed) that the other view measured as
+    surface are put back as measured; its true removals (1.5-4 mm spikes) are not, and neither are
+    false alarms where no other view sees the surface (the front view's far-left rim)."""
+    rng = np.random.default_rng(8)
+    z, zn, poses = _two_sphere_views(rng)
+    # the middle of the front view's disc (r ≈ 60 px), which the other view sees within 55° of head-on
+    v, u = np.mgrid[0:200, 0:200]
+    inner = np.isfinite(z) & (np.abs(u - 100) < 25) & (np.abs(v - 100) < 25)
+    pick = rng.random(z.shape)
+    false_alarm = inner & (pick < 0.02)
+    spikes = inner & (pick > 0.98)
+    rim = np.isfinite(z) & (u < 30) & np.isfinite(np.roll(z, 6, axis=1)) & (pick < 0.05)
+    measured = zn["front"].copy()
+    measured[spikes] -= rng.uniform(1.5, 4.0, spikes.sum())
+    raw = {"front": range_to_mesh(measured, K, RangeMeshConfig()), "right45": range_to_mesh(zn["right45"], K,
+                                                                                           RangeMeshConfig())}
+    # the spike stage's output: every removal refilled onto the surface
+    meshes = {"front": range_to_mesh(zn["front"], K, RangeMeshConfig()), "right45": raw["right45"]}
+    removed = {"front": false_alarm | spikes | rim, "right45": np.zeros(z.shape, dtype=bool)}
+    cfg = FreeSpaceConfig(recheck_factor=0.0)
+    r = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), cfg, None, raw, removed)
+    back = r.restored["front"]
+    # the band (2σ behind to 1σ in front) holds 82 % of the noise's normal distribution
+    assert back[false_alarm].mean() > 0.7
+    assert not back[spikes].any() and not back[rim].any()
+    assert not back[~removed["front"]].any() and not r.restored["right45"].any()
+    assert np.array_equal(r.meshes["front"].points[back], raw["front"].points[back])
+    # without the measured views nothing is put back
+    plain = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), cfg)
+    assert not plain.restored["front"].any()
+
+
+def test_recheck_finds_the_rest_of_a_run_of_spikes() -> None:
+    """A run of spikes along a row hides itself in the fits that judge it: once one of them is
+    removed, its neighbours are refitted without it and the others in front by more than the
+    factor's thresholds are flagged; no good neighbour is."""
+    rng = np.random.default_rng(4)
+    z = sphere_depth() + rng.normal(0, 0.1, (200, 200))
+    run = np.zeros(z.shape, dtype=bool)
+    run[100, 98:103] = True
+    z[run] -= np.array([1.6, 1.8, 1.5, 1.7, 1.9])
+    removed = np.zeros(z.shape, dtype=bool)
+    removed[100, 100] = True
+    noise = np.full(z.shape, 0.1)
+    found = recheck_beside(z, removed, noise, np.isfinite(z), SpikeConfig(), 2.0)
+    assert found[run & ~removed].all()
+    assert not found[~run].any()
+    assert not recheck_beside(z, np.zeros_like(removed), noise, np.isfinite(z), SpikeConfig(), 2.0).any()

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from pipeline.geometry import Intrinsics, apply, invert, project_points
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, mesh_from_points
 from pipeline.recon.register import IcpView, RegistrationConfig, prepare_icp_view, sample_grid, sample_quadrics
-from pipeline.recon.spikes import SpikeConfig, edge_samples, local_fit
+from pipeline.recon.spikes import SpikeConfig, edge_samples, local_fit, recheck_beside
 
 F64 = NDArray[np.float64]
 BoolGrid = NDArray[np.bool_]
@@ -43,7 +43,10 @@ class FreeSpaceConfig:
     elsewhere the test found 2 spikes for 73 good samples over seven simulated subjects;
     fallback_support: where the other view has no ICP quadric, its robust 5×5 quadric from at least
     this many neighbours is its surface (0: no fallback, such places are not tested);
-    fallback_variance: that fit's variance relative to one sample's (as ``target_variance``)."""
+    fallback_variance: that fit's variance relative to one sample's (as ``target_variance``);
+    confirm, confirm_band: put back the spike stage's removals that the view seeing them most
+    nearly head-on measured as surface: between ``confirm_band[0]`` σ behind and
+    ``confirm_band[1]`` σ in front of it (`confirmed_samples`)."""
 
     enabled: bool = True
     k_sigma: float = 2.5
@@ -53,6 +56,11 @@ class FreeSpaceConfig:
     edges_only: bool = True
     fallback_support: int = 7
     fallback_variance: float = 1.0
+    confirm: bool = True
+    confirm_band: tuple[float, float] = (2.0, 1.0)
+    confirm_spike_mm: float = 1.0
+    confirm_separation: float = 3.0
+    recheck_factor: float = 2.0
 
 
 @dataclass
@@ -61,6 +69,7 @@ class FreeSpaceResult:
     removed: dict[str, BoolGrid]  # (H, W) per view: samples found in another view's free space
     refilled: dict[str, int]
     excluded: dict[str, BoolGrid]  # (H, W) samples left in no triangle by the deletions
+    restored: dict[str, BoolGrid]  # (H, W) spike-stage removals confirmed by another view, put back
     report: dict[str, object] = field(default_factory=dict)
 
 
@@ -87,48 +96,61 @@ def target_quadrics(view: IcpView, min_support: int) -> tuple[F64 | None, BoolGr
     return out, ok
 
 
+def _cross_view(a: str, pa: F64, sa: F64, views: dict[str, IcpView], targets: dict[str, tuple[F64 | None, BoolGrid]],
+                T_model_from_scanner: dict[str, F64], K: Intrinsics, config: FreeSpaceConfig
+                ) -> list[tuple[F64, F64, F64, F64, BoolGrid]]:
+    """Points ``pa`` (N, 3) of view ``a`` (its scanner frame, mm; depth noise ``sa``, mm) against
+    each other view B's surface: per B, (how far each point lies in front of B's surface along B's
+    ray, measured across the surface (mm); that difference's σ (mm); the cosine of B's incidence
+    there; whether B measured the surface there at most ``max_incidence_deg`` obliquely)."""
+    cos_min = np.cos(np.radians(config.max_incidence_deg))
+    pm = apply(T_model_from_scanner[a], pa)
+    out = []
+    for b, vb in views.items():
+        qb, fallback = targets[b]
+        if b == a or qb is None:
+            continue
+        Tb = T_model_from_scanner[b]
+        pb = apply(invert(Tb), pm)
+        front = pb[:, 2] > 1.0  # in front of B's scanner (only such points project into its image)
+        pb[~front] = [0.0, 0.0, 1.0]
+        uv = project_points(pb, K)
+        q, ok = sample_quadrics(qb, uv, K)
+        nb, ok_n = sample_grid(vb.normals, uv)
+        sb, _ = sample_grid(np.stack([vb.sigma_mm, fallback.astype(np.float64)], axis=-1), uv)
+        ok &= ok_n
+        nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
+        ray_b = pb / pb[:, 2:3]  # (x_n, y_n, 1) of B's ray through the sample
+        gb = np.abs(np.sum(nb * ray_b, axis=1))
+        # A's depth noise across the surface, in B's frame
+        ray_a = ((pa / pa[:, 2:3]) @ T_model_from_scanner[a][:3, :3].T) @ Tb[:3, :3]
+        ga = np.abs(np.sum(nb * ray_a, axis=1))
+        cos_b = gb / np.linalg.norm(ray_b, axis=1)
+        seen = ok & front & (cos_b > cos_min)
+        # along B's ray, depth in front of B's surface; across the surface: × |n·ray| (ray z = 1)
+        ahead = (q[:, 2] - pb[:, 2]) * gb
+        # a fallback fit from few samples carries more of one sample's noise than a full one
+        var_b = config.target_variance + (config.fallback_variance - config.target_variance) * sb[:, 1]
+        sigma = np.sqrt((sa * ga) ** 2 + var_b * (sb[:, 0] * gb) ** 2)
+        out.append((ahead, sigma, cos_b, ga / np.linalg.norm(ray_a, axis=1), seen))
+    return out
+
+
 def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
                           config: FreeSpaceConfig, views: dict[str, IcpView] | None = None) -> dict[str, BoolGrid]:
     """(H, W) per view: samples lying in front of another view's surface along that view's rays.
     ``views``: the meshes prepared as for ICP (`register.prepare_icp_view`), if at hand."""
     if views is None:
         views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
-    cos_min = np.cos(np.radians(config.max_incidence_deg))
     targets = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
         cand = va.usable
         if config.edges_only:
             cand = cand & edge_samples(va.points[..., 2], SpikeConfig().edge_jump_mm)
-        pa = va.points[cand]
-        sa = va.sigma_mm[cand]
-        pm = apply(T_model_from_scanner[a], pa)
-        flag = np.zeros(len(pa), dtype=bool)
-        for b, vb in views.items():
-            qb, fallback = targets[b]
-            if b == a or qb is None:
-                continue
-            Tb = T_model_from_scanner[b]
-            pb = apply(invert(Tb), pm)
-            front = pb[:, 2] > 1.0  # in front of B's scanner (only such points project into its image)
-            pb[~front] = [0.0, 0.0, 1.0]
-            uv = project_points(pb, K)
-            q, ok = sample_quadrics(qb, uv, K)
-            nb, ok_n = sample_grid(vb.normals, uv)
-            sb, _ = sample_grid(np.stack([vb.sigma_mm, fallback.astype(np.float64)], axis=-1), uv)
-            ok &= ok_n
-            nb = nb / np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
-            ray_b = pb / pb[:, 2:3]  # (x_n, y_n, 1) of B's ray through the sample
-            gb = np.abs(np.sum(nb * ray_b, axis=1))
-            # A's depth noise across the surface, in B's frame
-            ray_a = ((pa / pa[:, 2:3]) @ T_model_from_scanner[a][:3, :3].T) @ Tb[:3, :3]
-            ga = np.abs(np.sum(nb * ray_a, axis=1))
-            seen = ok & front & (gb / np.linalg.norm(ray_b, axis=1) > cos_min)
-            # along B's ray, depth in front of B's surface; across the surface: × |n·ray| (ray z = 1)
-            ahead = (q[:, 2] - pb[:, 2]) * gb
-            # a fallback fit from few samples carries more of one sample's noise than a full one
-            var_b = config.target_variance + (config.fallback_variance - config.target_variance) * sb[:, 1]
-            sigma = np.sqrt((sa * ga) ** 2 + var_b * (sb[:, 0] * gb) ** 2)
+        flag = np.zeros(int(cand.sum()), dtype=bool)
+        for ahead, sigma, _, _, seen in _cross_view(a, va.points[cand], va.sigma_mm[cand], views, targets,
+                                                 T_model_from_scanner, K, config):
             flag |= seen & (ahead > np.maximum(config.min_mm, config.k_sigma * sigma))
         grid = np.zeros(cand.shape, dtype=bool)
         grid[cand] = flag
@@ -136,39 +158,110 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
     return out
 
 
+def confirmed_samples(raw: dict[str, RangeMesh], removed: dict[str, BoolGrid], T_model_from_scanner: dict[str, F64],
+                      K: Intrinsics, config: FreeSpaceConfig, views: dict[str, IcpView]) -> dict[str, BoolGrid]:
+    """(H, W) per view: samples the spike stage removed that another view confirms as surface.
+
+    raw: the views as measured (before the spike stage); removed: the spike stage's removals;
+    views: the spike-corrected views prepared as for ICP. A removed sample, at its measured place,
+    is confirmed when the view that sees that place most nearly head-on (within
+    ``max_incidence_deg``) measured its surface within ``confirm_band`` (σ units, behind, in front)
+    of it: a spike lies 1–4 mm along its own ray in front of the surface, which a view 45° away
+    sees 0.7–2.8 mm across it. The spike stage's false alarms sit where its local surface cannot
+    follow the shape (creases, ridges, silhouettes), which another view often sees on a smooth part.
+    """
+    targets = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
+    behind, front = config.confirm_band
+    out: dict[str, BoolGrid] = {}
+    for a, m in raw.items():
+        cand = removed[a] & np.isfinite(m.points[..., 2])
+        noise = views[a].sigma_mm
+        sa = noise[cand]
+        sa = np.where(np.isfinite(sa) & (sa > 0), sa, float(np.median(noise[views[a].usable])))
+        n = int(cand.sum())
+        best_cos, best_score = np.zeros(n), np.full(n, np.nan)
+        for ahead, sigma, cos_b, cos_a, seen in _cross_view(a, m.points[cand], sa, views, targets,
+                                                            T_model_from_scanner, K, config):
+            sig = np.maximum(sigma, 1e-6)
+            # only where a spike would stand out: its smallest offset along A's ray, across the surface
+            telling = config.confirm_spike_mm * cos_a / sig > front + config.confirm_separation
+            better = seen & telling & (cos_b > best_cos)
+            best_cos = np.where(better, cos_b, best_cos)
+            best_score = np.where(better, ahead / sig, best_score)
+        with np.errstate(invalid="ignore"):
+            ok = (best_score > -behind) & (best_score < front)
+        grid = np.zeros(cand.shape, dtype=bool)
+        grid[cand] = ok
+        out[a] = grid
+    return out
+
+
 def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
                              mesh_config: RangeMeshConfig, config: FreeSpaceConfig,
-                             views: dict[str, IcpView] | None = None) -> FreeSpaceResult:
+                             views: dict[str, IcpView] | None = None, raw: dict[str, RangeMesh] | None = None,
+                             spike_removed: dict[str, BoolGrid] | None = None) -> FreeSpaceResult:
     """Stage 3b: flag free-space violations with the registered poses and correct them (refill along
     the sample's ray onto its neighbours' quadratic, or delete). ``views`` as for
-    `free_space_violations`."""
+    `free_space_violations`. With ``raw`` (the views before the spike stage) and ``spike_removed``
+    (its removals), the removed samples another view confirms as surface are put back as measured
+    (`confirmed_samples`, when ``config.confirm``); ``excluded`` is then every present sample,
+    not removed, in no triangle of the output."""
     if config.enabled:
+        if views is None:
+            views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
         flags = free_space_violations(meshes, T_model_from_scanner, K, config, views)
     else:
         flags = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
+    restore = config.enabled and config.confirm and raw is not None and spike_removed is not None
+    if restore:
+        assert raw is not None and spike_removed is not None and views is not None
+        if config.recheck_factor > 0:
+            # the neighbours of every removal, judged again without any removed sample in their fits
+            for v, m in meshes.items():
+                flags[v] = flags[v] | recheck_beside(m.points[..., 2], spike_removed[v] | flags[v], m.noise_mm,
+                                                     m.confidence > 0, SpikeConfig(), config.recheck_factor)
+        confirmed = confirmed_samples(raw, {v: spike_removed[v] | flags[v] for v in meshes}, T_model_from_scanner,
+                                      K, config, views)
+        restored = {v: confirmed[v] & spike_removed[v] & ~flags[v] for v in meshes}
+        flags = {v: flags[v] & ~confirmed[v] for v in meshes}
+    else:
+        restored = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
     out: dict[str, RangeMesh] = {}
     refilled: dict[str, int] = {}
     excluded: dict[str, BoolGrid] = {}
     spike_cfg = SpikeConfig()
     for v, m in meshes.items():
         f = flags[v]
-        z = m.points[..., 2]
+        pts = m.points
+        if restored[v].any():
+            assert raw is not None
+            pts = np.where(restored[v][..., None], raw[v].points, pts)
+        z = pts[..., 2]
         valid = np.isfinite(z)
-        if not f.any():
+        if not f.any() and not restored[v].any():
             out[v], refilled[v], excluded[v] = m, 0, np.zeros_like(f)
             continue
-        sigma = float(np.nanmedian(m.noise_mm)) if np.isfinite(m.noise_mm).any() else 0.15
-        fit = local_fit(z, valid & ~f, spike_cfg, sigma, only=f)
-        refill = f & (fit.support >= spike_cfg.min_support) & np.isfinite(fit.pred)
-        new = m.points.copy()
-        new[f & ~refill] = np.nan
-        with np.errstate(invalid="ignore", divide="ignore"):
-            scale = np.where(refill, fit.pred / np.where(valid, z, 1.0), 1.0)
-        new = new * scale[..., None]
+        new = pts.copy()
+        refill = np.zeros_like(f)
+        if f.any():
+            sigma = float(np.nanmedian(m.noise_mm)) if np.isfinite(m.noise_mm).any() else 0.15
+            fit = local_fit(z, valid & ~f, spike_cfg, sigma, only=f)
+            refill = f & (fit.support >= spike_cfg.min_support) & np.isfinite(fit.pred)
+            new[f & ~refill] = np.nan
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(refill, fit.pred / np.where(valid, z, 1.0), 1.0)
+            new = new * scale[..., None]
         out[v] = mesh_from_points(new, mesh_config, m.noise_mm)
         refilled[v] = int(refill.sum())
-        # samples of the old mesh that the deletions left in no triangle
-        excluded[v] = (m.confidence > 0) & ~f & np.isfinite(new[..., 2]) & (out[v].confidence == 0)
+        if restore:
+            assert raw is not None and spike_removed is not None
+            gone = (spike_removed[v] & ~restored[v]) | f
+            excluded[v] = np.isfinite(raw[v].points[..., 2]) & ~gone & (out[v].confidence == 0)
+        else:
+            # samples of the old mesh that the deletions left in no triangle
+            excluded[v] = (m.confidence > 0) & ~f & np.isfinite(new[..., 2]) & (out[v].confidence == 0)
     report = {"enabled": config.enabled, **{v: {"removed": int(flags[v].sum()), "refilled": refilled[v],
-                                      "deleted": int(flags[v].sum()) - refilled[v]} for v in meshes}}
-    return FreeSpaceResult(meshes=out, removed=flags, refilled=refilled, excluded=excluded, report=report)
+                                                "deleted": int(flags[v].sum()) - refilled[v],
+                                                "restored": int(restored[v].sum())} for v in meshes}}
+    return FreeSpaceResult(meshes=out, removed=flags, refilled=refilled, excluded=excluded, restored=restored,
+                           report=report)

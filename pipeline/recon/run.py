@@ -212,6 +212,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     spike_keys: dict[str, str] = {}
     spike_masks: dict[str, NDArray[np.bool_]] = {}
     spike_excluded: dict[str, NDArray[np.bool_]] = {}
+    raw_meshes: dict[str, RangeMesh] = {}  # before the spike stage: the free-space stage may put samples back
     figures["range_mesh"], figures["spikes"] = {}, {}
     for v in views:
         rm, k1, _ = timed("range_mesh", lambda v=v: cache.run(
@@ -222,6 +223,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
             lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb)))
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
+        raw_meshes[v.name] = rm
         spike_excluded[v.name] = sr.excluded
         figures["range_mesh"][v.name] = {"samples": int(np.isfinite(v.range_mm).sum()), "triangles": len(rm.faces)}
         figures["spikes"][v.name] = {"removed": int(sr.removed.sum()), "refilled": sr.refilled, "deleted": sr.deleted}
@@ -249,14 +251,17 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         "freespace", (cfg.freespace, cfg.range_mesh), {"registration": k_reg, **{f"spikes_{n}": k for n, k in
                                                                                  spike_keys.items()}},
         lambda: remove_free_space_spikes(meshes, reg.T_final, K, cfg.range_mesh, cfg.freespace,
-                                         prepared() if cfg.freespace.enabled else None)))
+                                         prepared() if cfg.freespace.enabled else None, raw_meshes, spike_masks)))
     assert isinstance(fs, FreeSpaceResult)
     for n in meshes:
-        meshes[n], spike_masks[n] = fs.meshes[n], spike_masks[n] | fs.removed[n]
-        spike_excluded[n] = (spike_excluded[n] | fs.excluded[n]) & ~spike_masks[n]
+        meshes[n], spike_masks[n] = fs.meshes[n], (spike_masks[n] & ~fs.restored[n]) | fs.removed[n]
+        # with samples put back, the free-space stage's list is complete
+        spike_excluded[n] = (fs.excluded[n] if fs.restored[n].any() else spike_excluded[n] | fs.excluded[n]) \
+            & ~spike_masks[n]
         figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),  # stage 2 or free space
                                      "free_space_removed": int(fs.removed[n].sum()),
-                                     "free_space_refilled": fs.refilled[n]})
+                                     "free_space_refilled": fs.refilled[n],
+                                     "confirmed_restored": int(fs.restored[n].sum())})
     # 4. merge
     mr, k_merge, _ = timed("merge", lambda: cache.run(
         "merge", cfg.merge, {"registration": k_reg, "freespace": k_fs},

@@ -342,3 +342,27 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     out = mesh_from_points(new, mesh_config, noise)
     return SpikeResult(mesh=out, removed=flagged, refilled=int(refill.sum()), deleted=int(lonely.sum()),
                        excluded=valid & ~flagged & (out.confidence == 0))
+
+
+def recheck_beside(z: F64, removed: BoolGrid, noise_mm: F64, in_mesh: BoolGrid, config: SpikeConfig,
+                   factor: float) -> BoolGrid:
+    """(H, W) samples beside removed ones that are in front of a fit without any removed sample.
+
+    A run of spikes hides itself: each one's 5×5 fit leans on its neighbours in the run, and the
+    samples flagged late (crease line, image edge, median, another view) were still in the fits
+    that judged their neighbours. Here the samples within the window of a removed one are refitted
+    with every removed sample left out, and flagged when in front of that fit by more than
+    ``factor`` thresholds (max(min_mm, k_sigma · σ), σ the larger of the view's median and the
+    local noise ``noise_mm``). z: (H, W) depth (mm), NaN missing; in_mesh: samples that are surface.
+    """
+    valid = np.isfinite(z)
+    win = 2 * config.radius_px + 1
+    near = ndimage.binary_dilation(removed, np.ones((win, win), dtype=bool)) & valid & ~removed & in_mesh
+    if not near.any():
+        return near
+    known = np.isfinite(noise_mm)
+    sigma = float(np.median(noise_mm[known])) if known.any() else 0.15
+    fit = local_fit(z, valid & ~removed, config, sigma, only=near)
+    thr = np.maximum(config.min_mm, config.k_sigma * np.fmax(sigma, np.nan_to_num(noise_mm, nan=0.0)))
+    with np.errstate(invalid="ignore"):
+        return near & (fit.support >= config.min_support) & (fit.pred - z > factor * thr)

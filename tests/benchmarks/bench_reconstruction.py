@@ -118,7 +118,10 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
                                         else None}
                          for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
                          for k in [(off >= lo) & (off < hi)]},
-                     "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])]}
+                     "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
+                     # spike-stage removals that another view saw as surface, put back after registration
+                     "confirmed_restored": int(sum(f.get("confirmed_restored", 0)
+                                                   for f in result.report["figures"]["spikes"].values()))}
     # exact distances for the largest 1 % (a k-nearest-centroid search alone overestimates next to
     # the reduced mesh's large triangles: up to 40× with k = 8, and still 0.07 instead of 0.002 mm
     # on a test bump with k = 64)
