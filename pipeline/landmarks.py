@@ -35,15 +35,16 @@ LANDMARKS: dict[str, str] = {
     "right_tragus": "tragion, notch above the right ear's tragus",
     "left_tragus": "tragion, notch above the left ear's tragus",
     # Further standard soft-tissue landmarks (Farkas 1994), on skin the laser returns, spread over
-    # forehead, orbits, nose base, lips and chin: a 45-degree view shares about 19 of the 26 above
-    # with the front view, too few for sub-half-degree landmark registration at 1 mm noise.
+    # forehead, orbits, nose base, lips and chin: a 45-degree view shares only 18-19 of the 26 above
+    # with the front view, too few for sub-half-degree landmark-only registration at 1 mm noise
+    # (docs/reconstruction.md). Gonion is seen by the side views only.
     "metopion": "metopion, midline point of the forehead between the frontal eminences",
     "right_frontotemporale": "frontotemporale, most medial point of the right temporal crest on the forehead",
     "left_frontotemporale": "frontotemporale, most medial point of the left temporal crest on the forehead",
     "right_superciliare": "superciliare, highest point of the upper border of the right eyebrow's middle",
     "left_superciliare": "superciliare, highest point of the upper border of the left eyebrow's middle",
-    "right_orbitale_superius": "orbitale superius, highest point of the lower border of the right eyebrow (upper orbit margin)",
-    "left_orbitale_superius": "orbitale superius, highest point of the lower border of the left eyebrow (upper orbit margin)",
+    "right_orbitale_superius": "orbitale superius, top of the right eyebrow's lower border (upper orbit margin)",
+    "left_orbitale_superius": "orbitale superius, top of the left eyebrow's lower border (upper orbit margin)",
     "right_maxillofrontale": "maxillofrontale, base of the nasal root beside the right inner eye corner",
     "left_maxillofrontale": "maxillofrontale, base of the nasal root beside the left inner eye corner",
     "right_orbitale": "orbitale, lowest point of the lower margin of the right orbit",
@@ -56,8 +57,11 @@ LANDMARKS: dict[str, str] = {
     "left_crista_philtri": "crista philtri, left philtral column just above the vermilion border",
     "sublabiale": "sublabiale, deepest midline point of the labiomental fold, below the lower lip",
     "gnathion": "soft-tissue gnathion, midline chin point midway between pogonion and menton",
-    # Craniofacial tissue-depth landmarks (Rhine & Campbell 1980; Stephan's T-Table), on the lateral
-    # forehead, cheeks and jaw the front view sees: the width that fixes rotation about the vertical.
+    "right_gonion": "gonion, most lateral point of the right mandibular angle",
+    "left_gonion": "gonion, most lateral point of the left mandibular angle",
+    # Craniofacial tissue-depth landmarks (Rhine & Campbell 1980; Stephan's T-Table): the lateral
+    # forehead, orbit, cheek and jaw points the front view sees give the width that fixes rotation
+    # about the vertical; the midline ones the height.
     "right_frontal_eminence": "frontal eminence, most prominent point of the right frontal boss",
     "left_frontal_eminence": "frontal eminence, most prominent point of the left frontal boss",
     "right_lateral_orbit": "lateral orbit, right lateral orbital rim beside the outer eye corner",
@@ -70,8 +74,11 @@ LANDMARKS: dict[str, str] = {
     "left_occlusal_line": "occlusal line, left cheek at the level of the bite, lateral to the mouth",
     "right_sub_m2": "sub-M2, right mandible body below the lower second molar",
     "left_sub_m2": "sub-M2, left mandible body below the lower second molar",
-    "right_gonion": "gonion, most lateral point of the right mandibular angle",
-    "left_gonion": "gonion, most lateral point of the left mandibular angle",
+    "supraglabella": "supraglabella, midline point of the forehead about 10 mm above the glabella",
+    "rhinion": "rhinion, midline point of the nasal dorsum over the lower end of the nasal bones",
+    "mid_philtrum": "mid-philtrum, midline point of the philtrum halfway from subnasale to labrale superius",
+    "right_zygomatic_arch": "zygomatic arch, right cheekbone lateral to its prominence, where the arch begins",
+    "left_zygomatic_arch": "zygomatic arch, left cheekbone lateral to its prominence, where the arch begins",
 }
 
 MIRROR: dict[str, str] = {

@@ -606,6 +606,9 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
     up_back = np.array([0.0, 1.0, -1.0]) / np.sqrt(2.0)
     pts["gnathion"] = (0.5 * (pog + men) - 200.0 * up_back, up_back)
     front("metopion", 0.0, lay.brow_y + 28.0)
+    front("rhinion", 0.0, lay.nasion_y - 0.6 * (lay.nasion_y - lay.nose_tip_y))   # ~60 % down the dorsum
+    front("supraglabella", 0.0, lay.brow_y + 10.0)
+    front("mid_philtrum", 0.0, 0.5 * (lay.subnasale_y + lay.upper_lip_y))
     front("sublabiale", 0.0, lay.lower_lip_y - 9.0)          # the labiomental fold's centre line
     # Alar base: the groove around each ala (centre and radii as in _nose), posterolateral and lowest ends.
     ala_cx, ala_cy, ala_r = lay.alar_x - 5.5, lay.subnasale_y + 5.0, 6.5 * 1.08
@@ -616,7 +619,8 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
         px, py = lay.pupil[side]
         front(f"{nm}_frontotemporale", sx * 0.4 * p.face_width + dx, lay.brow_y + 12.0 + dy)
         # upper and lower borders of the brow band at its middle (simulator.albedo.brow_mask at t = 0.5)
-        brow_mid_x, brow_mid_y = sx * 0.5 * (lay.brow_x[0] + lay.brow_x[1]) + dx, lay.brow_y + 3.0 * np.sin(np.pi * 0.5 ** 0.8) + dy
+        brow_mid_x = sx * 0.5 * (lay.brow_x[0] + lay.brow_x[1]) + dx
+        brow_mid_y = lay.brow_y + 3.0 * np.sin(np.pi * 0.5 ** 0.8) + dy
         front(f"{nm}_superciliare", brow_mid_x, brow_mid_y + 2.3)
         front(f"{nm}_orbitale_superius", brow_mid_x, brow_mid_y - 2.3)
         (ix, iy) = lay.eye_inner[side]
@@ -628,7 +632,8 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
         # the philtral column meets the vermilion at the peak of the Cupid's bow (|x| = 5 mm, ~0.7 mm
         # above labrale superius): 0.8 mm above that
         front(f"{nm}_crista_philtri", sx * 5.0, lay.upper_lip_y + 1.5)
-        # Tissue-depth points over the frontal boss, the malar and the cheek/jaw lateral to the mouth.
+        # Tissue-depth points over the frontal boss, the orbit's rim, the malar, the cheek and jaw
+        # lateral to the mouth (supra-M2, occlusal line, sub-M2) and the start of the zygomatic arch.
         front(f"{nm}_frontal_eminence", sx * 28.0 + dx, lay.brow_y + 27.0 + dy)
         ox, oy = lay.eye_outer[side]
         front(f"{nm}_lateral_orbit", ox + sx * 7.0, oy + 1.0)
@@ -636,6 +641,7 @@ def _landmarks(v: F64, faces: NDArray[np.int32], p: Identity, lay: FaceLayout) -
         front(f"{nm}_supra_m2", sx * (lay.mouth_half + 14.0), lay.subnasale_y - 6.0)
         front(f"{nm}_occlusal_line", sx * (lay.mouth_half + 16.0), lay.mouth_y)
         front(f"{nm}_sub_m2", sx * (lay.mouth_half + 12.0), lay.lower_lip_y - 12.0)
+        front(f"{nm}_zygomatic_arch", sx * (lay.cheekbone_xy[0] + 8.0), lay.cheekbone_xy[1] + 2.0)
         # Gonion: the jaw's lateral surface at the mandibular angle, below and a little in front of tragion.
         pts[f"{nm}_gonion"] = (np.array([sx * 400.0, lay.menton_y + 0.3 * p.face_height, 8.0]),
                                np.array([-sx, 0.0, 0.0]))

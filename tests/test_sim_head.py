@@ -72,7 +72,7 @@ def test_every_landmark_lies_on_the_mesh_in_anatomical_order(head: HeadModel) ->
 def test_added_anthropometric_landmarks_sit_where_their_definitions_put_them(head: HeadModel) -> None:
     lm = head.landmarks
     for nm, sx in (("right", -1.0), ("left", 1.0)):
-        def x(name: str) -> float:
+        def x(name: str, nm: str = nm, sx: float = sx) -> float:
             return float(sx * lm[f"{nm}_{name}"][0])   # distance from the midline on its own side
         # every bilateral landmark lies on its own side of the face
         for name in LANDMARKS:
@@ -100,6 +100,7 @@ def test_added_anthropometric_landmarks_sit_where_their_definitions_put_them(hea
         for name in ("supra_m2", "occlusal_line", "sub_m2"):
             assert x(name) > x("mouth_corner") + 5.0, name
         assert lm[f"{nm}_supra_m2"][1] > lm[f"{nm}_occlusal_line"][1] > lm[f"{nm}_sub_m2"][1] > lm["menton"][1]
+        assert x("zygomatic_arch") > x("cheekbone") and lm[f"{nm}_zygomatic_arch"][2] < lm[f"{nm}_cheekbone"][2]
         # gonion: on the side of the jaw, the widest point of the lower face, behind the face
         assert x("gonion") > max(x("mouth_corner"), x("sub_m2")) + 5.0
         assert lm[f"{nm}_gonion"][2] < lm[f"{nm}_cheekbone"][2] - 20.0
@@ -109,8 +110,12 @@ def test_added_anthropometric_landmarks_sit_where_their_definitions_put_them(hea
     li, sl, pg = lm["lower_lip_mid"], lm["sublabiale"], lm["chin"]
     assert sl[2] < li[2] + (pg[2] - li[2]) * (sl[1] - li[1]) / (pg[1] - li[1])   # the fold is a concavity
     assert lm["menton"][2] < lm["gnathion"][2] < lm["chin"][2]
+    assert lm["metopion"][1] > lm["supraglabella"][1] > lm["glabella"][1] + 5.0
     assert lm["metopion"][1] > lm["glabella"][1] + 20.0
-    for name in ("metopion", "sublabiale", "gnathion"):
+    assert lm["nasion"][1] > lm["rhinion"][1] > lm["nose_tip"][1]
+    assert lm["nasion"][2] < lm["rhinion"][2] < lm["nose_tip"][2]
+    assert lm["subnasale"][1] > lm["mid_philtrum"][1] > lm["upper_lip_mid"][1]
+    for name in ("metopion", "supraglabella", "rhinion", "mid_philtrum", "sublabiale", "gnathion"):
         assert abs(lm[name][0]) < 1e-6 + 2 * abs(head.layout.asym), name
 
 
