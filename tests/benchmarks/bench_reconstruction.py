@@ -299,11 +299,12 @@ def landmark_errors(result: ReconResult, truth: SessionTruth) -> dict[str, Any]:
 
 
 def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: float = 1.0,
-                           trials: int = 100) -> dict[str, Any]:
+                           trials: int = 100, with_prior: bool = True) -> dict[str, Any]:
     """The issue's condition as stated: landmark-only registration (the pipeline's consensus + Powell,
     from the turntable start) on the true 3-D landmarks of each view, every point perturbed by
     ``noise_mm`` RMS (isotropic, so equal weights); all landmarks clicked in both views. Median and
-    p90 over trials, for the landmarks alone and for the MAP estimate with the turntable prior."""
+    p90 over trials, for the landmarks alone and (``with_prior``) for the MAP estimate with the
+    turntable prior."""
     from pipeline.geometry import T_scanner_from_model
     from pipeline.recon.register import RegistrationConfig, solve_landmarks
 
@@ -322,11 +323,11 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
         P = np.array([truth.landmarks_head[k] for k in common])
         Ps, Pf = apply(tv[side].T_scanner_from_head, P), apply(tv["front"].T_scanner_from_head, P)
         sd = noise_mm / np.sqrt(3.0)
-        err: dict[str, list[tuple[float, float]]] = {"alone": [], "map": []}
+        err: dict[str, list[tuple[float, float]]] = {"alone": [], "map": []} if with_prior else {"alone": []}
         for _ in range(trials):
             src = apply(T0[side], Ps + rng.normal(0, sd, P.shape))
             dst = apply(T0["front"], Pf + rng.normal(0, sd, P.shape))
-            for kind, prior_on in (("alone", False), ("map", True)):
+            for kind, prior_on in (("alone", False), ("map", True))[:2 if with_prior else 1]:
                 M, _, _, _, _ = solve_landmarks(src, dst, np.ones(len(P)), cfg, prior_on=prior_on)
                 e = ev.pose_errors({"front": T0["front"], side: M @ T0[side]}, Tt, "front", c)[side]
                 err[kind].append((e["rotation_deg"], e["translation_mm"]))
