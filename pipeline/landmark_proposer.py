@@ -14,8 +14,10 @@ intrinsics, turntable axis and the view's table angle, so the same rules hold fo
 - inner brow ends: the medial end of the dark band above each eye;
 - crista philtri: the top of the lip region beside the midline (Cupid's bow peaks);
 - sublabiale: the floor of the labiomental fold on the midline profile below the lower lip;
-- nasion, glabella, chin, orbitale (little relief of their own in a range image): placed from
-  the pupils and the lower lip by adult anthropometry, with low confidence.
+- mid-philtrum: halfway between subnasale and labrale superius;
+- nasion, glabella, supraglabella, rhinion, chin, orbitale (little relief of their own in a range
+  image): placed from the pupils, the nose tip and the lower lip by adult anthropometry, with low
+  confidence.
 
 The other landmarks (pipeline.landmarks: forehead, lateral orbit, cheek and jaw points, alar
 base, ears) are left to the operator.
@@ -218,18 +220,30 @@ def _sublabiale(f: _Face, out: dict[str, Proposal]) -> None:
 def _priors(f: _Face, out: dict[str, Proposal]) -> None:
     """Midline points with little relief of their own, placed from found features by anthropometry.
 
-    The nasion lies about 9 mm above the pupil line and the glabella about 6 mm above that;
-    the pogonion about 11 mm below the lower-lip midpoint; each orbitale about 11 mm below its
-    pupil (adult means, Farkas 1994). Their confidence is low: the operator should check them.
+    The nasion lies about 9 mm above the pupil line, the glabella about 6 mm and the supraglabella
+    about 16 mm above that, the rhinion 60 % of the way from the nasion down to the nose tip; the
+    pogonion about 11 mm below the lower-lip midpoint; each orbitale about 11 mm below its pupil
+    (adult means, Farkas 1994). Their confidence is low: the operator should check them. The
+    mid-philtrum is halfway between the subnasale and the upper lip's midpoint.
     """
     ys = [_model_y(f, out[n]) for n in ("right_pupil", "left_pupil") if n in out]
     ys = [y for y in ys if np.isfinite(y)]
     if ys:
         y_eye = float(np.mean(ys))
-        for name, dy in (("nasion", 9.0), ("glabella", 15.0)):
+        for name, dy in (("nasion", 9.0), ("glabella", 15.0), ("supraglabella", 25.0)):
             uv = _midline_at(f, y_eye + dy)
             if uv is not None:
-                out[name] = Proposal(uv[0], uv[1], 0.35)
+                out[name] = Proposal(uv[0], uv[1], 0.35 if name != "supraglabella" else 0.25)
+        # rhinion: about 60 % of the way down the dorsum from the nasion to the tip (y = 0 here)
+        uv = _midline_at(f, 0.4 * (y_eye + 9.0))
+        if uv is not None:
+            out["rhinion"] = Proposal(uv[0], uv[1], 0.3)
+    # mid-philtrum: halfway between subnasale and labrale superius, both found from the relief/colour
+    if "subnasale" in out and "upper_lip_mid" in out:
+        y_sn, y_ls = _model_y(f, out["subnasale"]), _model_y(f, out["upper_lip_mid"])
+        uv = _midline_at(f, 0.5 * (y_sn + y_ls)) if np.isfinite(y_sn) and np.isfinite(y_ls) else None
+        if uv is not None:
+            out["mid_philtrum"] = Proposal(uv[0], uv[1], 0.5)
     for side in ("right", "left"):
         pupil = out.get(f"{side}_pupil")
         xy = _model_xy(f, pupil) if pupil is not None else None

@@ -5,9 +5,10 @@ two virtual subjects × the three default views, for every landmark visible in a
 
     nose tip ≤ 5, pupils ≤ 2, upper lip ≤ 5, lower lip / subnasale ≤ 9, nasion / glabella ≤ 7,
     mouth corners ≤ 18 (median ≤ 4), eye corners ≤ 16 (median ≤ 10), chin ≤ 22 (placed by
-    anthropometry), crista philtri ≤ 6, sublabiale ≤ 6 (only where the labiomental fold is seen),
-    orbitale ≤ 4 (placed 11 mm below the pupil, the simulator's own rule: this checks the placement
-    through the range geometry, not the anatomy). tests/benchmarks/bench_landmark_proposer.py
+    anthropometry), crista philtri ≤ 6, mid-philtrum ≤ 6, sublabiale ≤ 6 (only where the
+    labiomental fold is seen); orbitale ≤ 4, rhinion ≤ 8, supraglabella ≤ 6 (placed by the same
+    anthropometric rules the simulator uses: this checks the placement through the range
+    geometry, not the anatomy). tests/benchmarks/bench_landmark_proposer.py
     reports the full distribution.
 """
 
@@ -24,8 +25,8 @@ MAX_PX = {"nose_tip": 5.0, "right_pupil": 2.0, "left_pupil": 2.0, "upper_lip_mid
           "right_eye_inner": 16.0, "right_eye_outer": 16.0, "left_eye_inner": 16.0, "left_eye_outer": 16.0,
           "chin": 22.0, "right_brow_inner": 26.0, "left_brow_inner": 26.0,
           "right_crista_philtri": 6.0, "left_crista_philtri": 6.0, "sublabiale": 6.0,
-          "right_orbitale": 4.0, "left_orbitale": 4.0}
-ALWAYS = ("nose_tip", "subnasale", "upper_lip_mid", "lower_lip_mid")
+          "right_orbitale": 4.0, "left_orbitale": 4.0, "mid_philtrum": 6.0, "rhinion": 8.0, "supraglabella": 6.0}
+ALWAYS = ("nose_tip", "subnasale", "upper_lip_mid", "lower_lip_mid", "mid_philtrum", "rhinion", "supraglabella")
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,8 @@
 """Landmark proposer accuracy on simulated views: pixel error against the simulator's truth.
 
 Prints JSON: per landmark, how often it was proposed when visible, and the median / 90th
-percentile / max error in RGB pixels (400×400 images, ~1 mm per pixel at the default set-up).
+percentile / max error in RGB pixels (400×400 images, ~1 mm per pixel at the default set-up);
+and which canonical landmarks (pipeline.landmarks) the proposer never gives, left to the operator.
 Run: python tests/benchmarks/bench_landmark_proposer.py [N_SEEDS]
 """
 
@@ -14,6 +15,7 @@ import time
 import numpy as np
 
 from pipeline.landmark_proposer import propose_landmarks
+from pipeline.landmarks import LANDMARKS
 from simulator.world import SimWorld
 
 
@@ -54,6 +56,8 @@ def main() -> None:
                    "max_px": round(float(np.max(errors[name])), 2) if name in errors else None,
                    "proposed_when_hidden": false_pos.get(name, 0)}
             for name in sorted(visible)},
+        "proposed_names": len(errors),
+        "left_to_operator": [n for n in LANDMARKS if n not in errors],
     }
     print(json.dumps(report, indent=1))
 
