@@ -46,18 +46,20 @@ SPHERE_CENTRE_MODEL_MM = (0.0, 0.0, 90.0)
 def virtual_head(seed: int) -> HeadModel | None:
     """The virtual subject of ``seed`` from the cache folder named by $FACESCAN_SIM_CACHE, if set.
 
-    The key hashes the seed and the source of the head and albedo builders, so a changed
-    simulator never reuses a stale head. Returns None when no cache folder is set.
+    The key hashes the seed and the source of the head and albedo builders and of the landmark
+    list they place, so a changed simulator never reuses a stale head. Returns None when no cache
+    folder is set.
     """
     folder = os.environ.get(CACHE_ENV)
     if not folder:
         return None
+    import pipeline.landmarks
     import simulator.albedo
     import simulator.head
     from simulator.head import build_head, sample_identity
 
     h = hashlib.sha256(str(seed).encode())
-    for mod in (simulator.head, simulator.albedo):
+    for mod in (simulator.head, simulator.albedo, pipeline.landmarks):
         h.update(Path(str(mod.__file__)).read_bytes())
     path = Path(folder) / f"head-{h.hexdigest()[:20]}.pkl"
     if path.is_file():
