@@ -409,7 +409,7 @@ def test_landmark_over_a_hole_is_ray_cast_onto_the_surface() -> None:
 def test_free_space_test_flags_spikes_in_front_of_the_other_view() -> None:
     """Spikes of one view (1-4 mm towards its scanner) lie in the air another view saw through:
     flagged where that view sees the place; dents (pushed away, behind the other view's surface)
-    and good samples are not; refilled samples land back on the sphere."""
+    and good samples are not; flagged samples are deleted, or refilled back onto the sphere."""
     rng = np.random.default_rng(5)
     z = sphere_depth()
     meshes, poses = {}, {}
@@ -448,7 +448,11 @@ def test_free_space_test_flags_spikes_in_front_of_the_other_view() -> None:
     # its samples are all on the sphere; only next to a pair of adjacent dents (no scanner makes
     # those) is the front view's fitted surface pulled back far enough to flag one
     assert flags["right45"].sum() / np.isfinite(z).sum() < 0.002
-    fixed = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), cfg)
+    # deleted by default; with ``refill`` moved back onto the neighbours' fit
+    gone = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(), cfg)
+    assert gone.refilled["front"] == 0 and not np.isfinite(gone.meshes["front"].points[f][:, 2]).any()
+    fixed = remove_free_space_spikes(meshes, poses, K, RangeMeshConfig(),
+                                     FreeSpaceConfig(edges_only=False, refill=True))
     back = fixed.meshes["front"].points[f & np.isfinite(fixed.meshes["front"].points[..., 2])]
     assert fixed.refilled["front"] > 0.8 * f.sum()
     assert np.abs(np.linalg.norm(back - [0.0, 0.0, 1000.0], axis=1) - 90.0).max() < 0.5

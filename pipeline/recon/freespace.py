@@ -13,8 +13,13 @@ step, `spikes.edge_samples`), where the spikes are. B's quadratics are the ICP's
 12 of the 5×5 neighbours); where B has too few for those, next to its own holes and silhouettes,
 the spike stage's robust fit from fewer neighbours stands in (`target_quadrics`).
 
-Flagged samples are moved along their own ray onto the robust quadratic of their neighbours (the
-spike stage's fit, without the flagged samples) and deleted where that fit has too little support.
+Flagged samples are deleted (``refill``: moved along their own ray onto the robust quadratic of
+their neighbours instead). Two more uses of the registered views: the samples beside any removal
+are judged again with every removed sample left out of their fits (`spikes.recheck_beside`: a run
+of spikes hides itself in the fits that judge it), and a removal or rechecked sample that the view
+seeing it most nearly head-on measured as surface, within its noise, is kept or put back as
+measured (`confirmed_samples`: the spike stage's false alarms sit at creases, ridges and
+silhouettes that a view 45° away often sees on a smooth part).
 """
 
 from __future__ import annotations
@@ -44,9 +49,17 @@ class FreeSpaceConfig:
     fallback_support: where the other view has no ICP quadric, its robust 5×5 quadric from at least
     this many neighbours is its surface (0: no fallback, such places are not tested);
     fallback_variance: that fit's variance relative to one sample's (as ``target_variance``);
-    confirm, confirm_band: put back the spike stage's removals that the view seeing them most
-    nearly head-on measured as surface: between ``confirm_band[0]`` σ behind and
-    ``confirm_band[1]`` σ in front of it (`confirmed_samples`)."""
+    confirm, confirm_band, confirm_spike_mm, confirm_separation: put back the spike stage's
+    removals that the view seeing them most nearly head-on measured as surface: between
+    ``confirm_band[0]`` σ behind and ``confirm_band[1]`` σ in front of it, asked only of views for
+    which a spike of ``confirm_spike_mm`` along the sample's own ray would lie more than
+    ``confirm_band[1] + confirm_separation`` σ in front (`confirmed_samples`);
+    recheck_factor: the samples beside a removal are spikes when in front of a fit without any
+    removed sample by this many spike-stage thresholds (`spikes.recheck_beside`; 0: off);
+    refill: move flagged samples onto their neighbours' fit instead of deleting them (deleting is
+    better here: the samples this stage finds sit where the local fit does not follow the surface,
+    and the merge bridges a missing sample better than a refill that smooths the crease; over
+    seven simulated subjects merged-face p99 0.229-0.294 against 0.242-0.298 mm refilled)."""
 
     enabled: bool = True
     k_sigma: float = 2.5
@@ -61,6 +74,7 @@ class FreeSpaceConfig:
     confirm_spike_mm: float = 1.0
     confirm_separation: float = 3.0
     recheck_factor: float = 2.0
+    refill: bool = False
 
 
 @dataclass
@@ -202,30 +216,36 @@ def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner:
                              spike_removed: dict[str, BoolGrid] | None = None) -> FreeSpaceResult:
     """Stage 3b: flag free-space violations with the registered poses and correct them (refill along
     the sample's ray onto its neighbours' quadratic, or delete). ``views`` as for
-    `free_space_violations`. With ``raw`` (the views before the spike stage) and ``spike_removed``
-    (its removals), the removed samples another view confirms as surface are put back as measured
-    (`confirmed_samples`, when ``config.confirm``); ``excluded`` is then every present sample,
-    not removed, in no triangle of the output."""
+    `free_space_violations`. With ``spike_removed`` (the spike stage's removals) the samples beside
+    any removal are judged again without the removed ones (`spikes.recheck_beside`, when
+    ``config.recheck_factor`` > 0); with ``raw`` (the views before the spike stage) too, the
+    removals and rechecked samples another view confirms as surface are kept or put back as
+    measured (`confirmed_samples`, when ``config.confirm``), and ``excluded`` is then every present
+    sample, not removed, in no triangle of the output. ``removed``: free-space violations and
+    rechecked samples; ``restored``: the spike stage's removals put back."""
     if config.enabled:
         if views is None:
             views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
         flags = free_space_violations(meshes, T_model_from_scanner, K, config, views)
     else:
         flags = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
+    rechecked = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
+    if config.enabled and spike_removed is not None and config.recheck_factor > 0:
+        # the neighbours of every removal, judged again without any removed sample in their fits
+        for v, m in meshes.items():
+            rechecked[v] = recheck_beside(m.points[..., 2], spike_removed[v] | flags[v], m.noise_mm,
+                                          m.confidence > 0, SpikeConfig(), config.recheck_factor) & ~flags[v]
     restore = config.enabled and config.confirm and raw is not None and spike_removed is not None
     if restore:
         assert raw is not None and spike_removed is not None and views is not None
-        if config.recheck_factor > 0:
-            # the neighbours of every removal, judged again without any removed sample in their fits
-            for v, m in meshes.items():
-                flags[v] = flags[v] | recheck_beside(m.points[..., 2], spike_removed[v] | flags[v], m.noise_mm,
-                                                     m.confidence > 0, SpikeConfig(), config.recheck_factor)
-        confirmed = confirmed_samples(raw, {v: spike_removed[v] | flags[v] for v in meshes}, T_model_from_scanner,
+        confirmed = confirmed_samples(raw, {v: spike_removed[v] | rechecked[v] for v in meshes}, T_model_from_scanner,
                                       K, config, views)
+        # a sample in front of some view's surface stays removed whatever another view says
         restored = {v: confirmed[v] & spike_removed[v] & ~flags[v] for v in meshes}
-        flags = {v: flags[v] & ~confirmed[v] for v in meshes}
+        rechecked = {v: rechecked[v] & ~confirmed[v] for v in meshes}
     else:
         restored = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
+    flags = {v: flags[v] | rechecked[v] for v in meshes}
     out: dict[str, RangeMesh] = {}
     refilled: dict[str, int] = {}
     excluded: dict[str, BoolGrid] = {}
@@ -243,14 +263,14 @@ def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner:
             continue
         new = pts.copy()
         refill = np.zeros_like(f)
-        if f.any():
+        if f.any() and config.refill:
             sigma = float(np.nanmedian(m.noise_mm)) if np.isfinite(m.noise_mm).any() else 0.15
             fit = local_fit(z, valid & ~f, spike_cfg, sigma, only=f)
             refill = f & (fit.support >= spike_cfg.min_support) & np.isfinite(fit.pred)
-            new[f & ~refill] = np.nan
             with np.errstate(invalid="ignore", divide="ignore"):
                 scale = np.where(refill, fit.pred / np.where(valid, z, 1.0), 1.0)
             new = new * scale[..., None]
+        new[f & ~refill] = np.nan
         out[v] = mesh_from_points(new, mesh_config, m.noise_mm)
         refilled[v] = int(refill.sum())
         if restore:
