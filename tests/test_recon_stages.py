@@ -242,6 +242,11 @@ def test_occluding_rim_lets_a_cavity_patch_drop() -> None:
     assert np.abs(released[inner] - 100.0).max() < 0.15 < 0.5 < np.abs(plain[inner] - 100.0).max()
     assert np.sqrt(np.mean((released[hole] - 100.0) ** 2)) < 0.75 * np.sqrt(np.mean((plain[hole] - 100.0) ** 2))
     assert np.array_equal(released[~hole], r[~hole])
+    # a pit whose rim falls into it on every side keeps its whole rim (the patch stays anchored)
+    y, x = np.mgrid[-20:21, -20:21].astype(float)
+    cone = 100.0 + 1.5 * np.maximum(np.abs(x), np.abs(y))
+    pit = np.maximum(np.abs(x), np.abs(y)) <= 3
+    assert not occluding_rim(np.where(pit, np.nan, cone), pit, 1.0, 300).any()
 
 
 def test_grid_mesh_and_small_loops() -> None:

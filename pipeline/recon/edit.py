@@ -34,18 +34,20 @@ class EditConfig:
     """min_island_mm2: components smaller than this area are removed; gap_mm: gaps up to about twice
     this wide are bridged; max_hole_mm2: larger holes are reported but still filled; fair_order:
     2 = thin plate, 3 = Σ|∇Δr|² (measured worse); tension_mm: length beyond which a patch relaxes
-    to a membrane (0 = none); weak_data_weight: data-term weight per unit of
-    summed confidence for weak cells inside a hole (0 = ignore them)."""
+    to a membrane about its rim's quadric (0 = none); weak_data_weight: data-term weight per unit
+    of summed confidence for weak cells inside a hole (0 = ignore them); occluding_slope /
+    occluding_max_mm2: see below (0 = off)."""
 
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
     fair_order: int = 2
-    # tension length ℓ (mm): energy Σ(Δr)² + (h/ℓ)² Σ|∇r|² at grid step h. The thin plate alone keeps
-    # the rim's slope across the whole hole (clamped to the neck's slope it dipped 2.4 mm below the
-    # unobserved chin-neck crease); the membrane term bends a patch back to the rim's level beyond
-    # about ℓ from it. Measured on subjects 1-7 (docs/reconstruction.md): 1.8-4.5 mm about equal,
-    # 0 (pure thin plate) worst; a pure membrane loses the curvature near the rim
+    # tension length ℓ (mm): energy Σ(Δr)² + (h/ℓ)² Σ|∇(r − q)|² at grid step h, q the hole's rim
+    # quadric. The thin plate alone keeps the rim's slope (and its noise) across the whole hole
+    # (clamped to the neck's slope it dipped below the unobserved chin-neck crease); the membrane
+    # term bends a patch back to the rim's quadric beyond about ℓ from it. Measured on subjects
+    # 1-12 (docs/reconstruction.md): 1.8-5.8 mm about equal, 0 (pure thin plate) worst; a pure
+    # membrane loses the curvature near the rim
     tension_mm: float = 3.0
     # × summed confidence: how firmly a patch follows weak measurements. Measured on subjects 1-7
     # (docs/reconstruction.md): a firm hold (100, i.e. 10-25 per weak cell against the fairing's
@@ -94,9 +96,8 @@ def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | Non
                  exclude: NDArray[np.bool_] | None = None) -> F64:
     """Per connected region of ``unknown`` cells, the least-squares quadric r(row, col) through the
     known cells within ``ring`` cells of it (but not in ``exclude``) and its own cells' finite
-    ``soft_radius`` (weak data),
-    evaluated on the region and one ring around it (mm; NaN elsewhere and where fewer than 12
-    cells determine it). The base a patch's tension pulls its slopes towards: a hole on any
+    ``soft_radius`` (weak data), evaluated on the region and one ring around it (mm; NaN elsewhere
+    and where fewer than 12 cells determine it). The base a patch's tension pulls its slopes towards: a hole on any
     quadric is then filled exactly, however strong the tension."""
     h, w = radius.shape
     known = np.isfinite(radius) & ~unknown
@@ -130,10 +131,13 @@ def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | Non
     return base
 
 
-def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_cells: int) -> NDArray[np.bool_]:
+def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_cells: int,
+                  max_share: float = 0.5) -> NDArray[np.bool_]:
     """Known cells 4-adjacent to a region of ``unknown`` cells of at most ``max_cells`` cells whose
     radius (mm) falls towards it by more than ``min_fall`` mm per cell (measured from the cell
-    behind them, on the side away from the region)."""
+    behind them, on the side away from the region). A region where such cells would be more than
+    ``max_share`` of its rim (a pit falling in on every side) keeps its whole rim, so every patch
+    stays anchored to measured cells."""
     h, w = radius.shape
     known = np.isfinite(radius) & ~unknown
     out = np.zeros((h, w), dtype=bool)
@@ -148,6 +152,14 @@ def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_
         behind = (slice(1 - dv, h - 1 - dv), slice(1 - du, w - 1 - du))
         fall = radius[behind] - radius[c]
         out[c] |= known[c] & small[ahead] & np.isfinite(fall) & (fall > min_fall)
+    cross = ndimage.generate_binary_structure(2, 1)
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        if sl is None or not small[sl].any():
+            continue
+        win = tuple(slice(max(x.start - 1, 0), x.stop + 1) for x in sl)
+        rim = ndimage.binary_dilation(lab[win] == k, structure=cross) & known[win]
+        if out[win][rim].sum() > max_share * rim.sum():
+            out[win] &= ~rim
     return out
 
 
@@ -159,9 +171,8 @@ def fair_fill(radius: F64, unknown: NDArray[np.bool_], order: int = 2, soft_radi
     whose curvature also continues the rim's), plus ``tension`` · Σ|∇(r − q)|² over the grid edges
     that touch an unknown cell, q the hole's rim quadric (``rim_quadrics``; a membrane term, in
     cells: 1/√tension is its length in cells; known cells in ``fit_exclude`` are left out of the
-    quadric). Unknown
-    cells with a finite ``soft_radius`` add soft_weight · (r − soft_radius)² (weak measurements the
-    patch leans on). Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
+    quadric). Unknown cells with a finite ``soft_radius`` add soft_weight · (r − soft_radius)²
+    (weak measurements the patch leans on). Returns a copy; unknown cells with no finite neighbourhood stay NaN."""
     out = radius.copy()
     if not unknown.any():
         return out
