@@ -4,10 +4,11 @@ the turntable start, landmarks alone (no turntable prior).
 
 With the former 26 landmarks a 45-degree view shared only 18-19 with the front view, and even the
 closed-form optimum on the true points had a 90th percentile of 0.6-0.8 degrees: < 0.5 degrees was
-out of reach. The standard landmarks added since (pipeline.landmarks) give 35-42 shared ones. The
-benchmark (tests/benchmarks/bench_reconstruction.py, ``landmark_only_1mm_3d_noise``, 100 trials)
-measures p90 0.44-0.53 degrees on 13 of the 14 side views of subjects 1-7 and 0.59 on subject 1's
-right view; this test checks one held-out subject (8) on 20 fixed trials.
+out of reach. The standard landmarks added since (pipeline.landmarks, 64) give 40-46 shared ones.
+The benchmark (tests/benchmarks/bench_reconstruction.py, ``landmark_only_1mm_3d_noise``, 100
+trials) measures p90 0.39-0.52 degrees and <= 0.65 mm over the 14 side views of subjects 1-7,
+< 0.5 degrees in 12 of them (subject 1 right 0.52, subject 2 left 0.50): at the bound, not with
+margin. This test checks one held-out subject (8) on 20 fixed trials (p90 0.45 / 0.47 degrees).
 """
 
 from __future__ import annotations
