@@ -95,39 +95,49 @@ def _edge_differences(unknown: NDArray[np.bool_], domain: NDArray[np.bool_]) -> 
 def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | None = None, ring: int = 3,
                  exclude: NDArray[np.bool_] | None = None) -> F64:
     """Per connected region of ``unknown`` cells, the least-squares quadric r(row, col) through the
-    known cells within ``ring`` cells of it (but not in ``exclude``) and its own cells' finite
-    ``soft_radius`` (weak data), evaluated on the region and one ring around it (mm; NaN elsewhere
-    and where fewer than 12 cells determine it). The base a patch's tension pulls its slopes towards: a hole on any
-    quadric is then filled exactly, however strong the tension."""
+    known cells within ``ring`` cells of it (but not in ``exclude``; a cell near several regions
+    counts for the nearest) and its own cells' finite ``soft_radius`` (weak data), evaluated on the
+    region and one ring around it (mm; NaN elsewhere and where fewer than 12 cells determine it).
+    The base a patch's tension pulls its slopes towards: a hole on any quadric is then filled
+    exactly, however strong the tension."""
     h, w = radius.shape
+    base = np.full((h, w), np.nan)
+    lab, n = ndimage.label(unknown)
+    if n == 0:
+        return base
     known = np.isfinite(radius) & ~unknown
     if exclude is not None:
         known &= ~exclude
     vals = np.where(known, radius, np.nan)
     if soft_radius is not None:
         vals = np.where(unknown & np.isfinite(soft_radius), soft_radius, vals)
-    base = np.full((h, w), np.nan)
-    lab, _ = ndimage.label(unknown)
-    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
-        if sl is None:
-            continue
-        win = tuple(slice(max(x.start - ring, 0), x.stop + ring) for x in sl)
-        region = lab[win] == k
-        fit = ndimage.binary_dilation(region, iterations=ring) & known[win]
-        fit |= region & np.isfinite(vals[win])
-        zone = ndimage.binary_dilation(region)
-        if fit.sum() < 12:
-            continue
-        v, u = np.nonzero(fit)
-        v0, u0 = v.mean(), u.mean()
+    # every cell's nearest region, so all regions are fitted at once from per-region sums
+    dist, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+    owner = lab[iv, iu]
+    fit = np.isfinite(vals) & (dist <= ring)
+    zone = dist <= 1
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    cnt = np.bincount(owner[fit], minlength=n + 1).astype(np.float64)
+    v0 = np.bincount(owner[fit], vv[fit], minlength=n + 1) / np.maximum(cnt, 1)
+    u0 = np.bincount(owner[fit], uu[fit], minlength=n + 1) / np.maximum(cnt, 1)
 
-        def terms(vv: NDArray[np.int64], uu: NDArray[np.int64], v0: float = v0, u0: float = u0) -> F64:
-            a, b = vv - v0, uu - u0
-            return np.stack([np.ones(len(a)), a, b, a * a, a * b, b * b], axis=1)
+    def terms(sel: NDArray[np.bool_]) -> F64:
+        a, b = vv[sel] - v0[owner[sel]], uu[sel] - u0[owner[sel]]
+        return np.stack([np.ones(len(a)), a, b, a * a, a * b, b * b], axis=1)
 
-        coef = np.linalg.lstsq(terms(v, u), vals[win][fit], rcond=None)[0]
-        zv, zu = np.nonzero(zone)
-        base[win][zv, zu] = terms(zv, zu) @ coef
+    t, o, y = terms(fit), owner[fit], vals[fit]
+    ata = np.zeros((n + 1, 6, 6))
+    np.add.at(ata, o, t[:, :, None] * t[:, None, :])
+    aty = np.zeros((n + 1, 6))
+    np.add.at(aty, o, t * y[:, None])
+    ok = cnt >= 12
+    ok[0] = False
+    # a relative ridge on each coefficient keeps a degenerate window (a one-cell-wide rim) solvable
+    ridge = 1e-10 * np.einsum("kii->ki", ata)[:, :, None] * np.eye(6) + 1e-12 * np.eye(6)
+    coef = np.zeros((n + 1, 6))
+    coef[ok] = np.linalg.solve(ata[ok] + ridge[ok], aty[ok][..., None])[..., 0]
+    ev = zone & ok[owner]
+    base[ev] = np.sum(terms(ev) * coef[owner[ev]], axis=1)
     return base
 
 
