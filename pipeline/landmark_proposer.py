@@ -19,8 +19,11 @@ intrinsics, turntable axis and the view's table angle, so the same rules hold fo
   image): placed from the pupils, the nose tip and the lower lip by adult anthropometry, with low
   confidence.
 
-The other landmarks (pipeline.landmarks: forehead, lateral orbit, cheek and jaw points, alar
-base, ears) are left to the operator.
+- metopion, lateral orbit, supra-M2, occlusal line, sub-M2: offsets from the pupils and the
+  found eye and mouth corners (anthropometry, low confidence).
+
+The other landmarks (pipeline.landmarks: temples, brow borders, alar base, cheekbone, gonion,
+gnathion, menton, ears) are left to the operator.
 
 Outputs are RGB pixel coordinates (u, v) with a confidence in [0, 1] (docs/frames.md).
 """
@@ -259,6 +262,36 @@ def _priors(f: _Face, out: dict[str, Proposal]) -> None:
             out["chin"] = Proposal(uv[0], uv[1], 0.3)
 
 
+# Landmarks placed relative to a found one (model mm: lateral away from the midline, up), adult
+# anthropometry (Farkas 1994; tissue-depth landmark descriptions): rough pre-fills for the operator.
+RELATIVE_MM: dict[str, tuple[str, float, float]] = {
+    "lateral_orbit": ("eye_outer", 7.0, 1.0),
+    "supra_m2": ("mouth_corner", 14.0, 14.0),
+    "occlusal_line": ("mouth_corner", 16.0, 0.0),
+    "sub_m2": ("mouth_corner", 12.0, -14.0),
+}
+METOPION_ABOVE_PUPILS_MM = 45.0
+
+
+def _relative(f: _Face, out: dict[str, Proposal]) -> None:
+    """Metopion above the pupils and the cheek/orbit points beside a found eye or mouth corner, on
+    the surface, with low confidence; none where the surface there is not seen."""
+    ys = [xy[1] for n in ("right_pupil", "left_pupil") if n in out and (xy := _model_xy(f, out[n])) is not None]
+    if ys:
+        uv = _midline_at(f, float(np.mean(ys)) + METOPION_ABOVE_PUPILS_MM)
+        if uv is not None:
+            out["metopion"] = Proposal(uv[0], uv[1], 0.2)
+    for side, sx in (("right", -1.0), ("left", 1.0)):
+        for name, (ref, dx, dy) in RELATIVE_MM.items():
+            p = out.get(f"{side}_{ref}")
+            xy = _model_xy(f, p) if p is not None else None
+            if xy is None:
+                continue
+            uv = _surface_at(f, xy[0] + sx * dx, xy[1] + dy)
+            if uv is not None:
+                out[f"{side}_{name}"] = Proposal(uv[0], uv[1], 0.2)
+
+
 def _lab(rgb: NDArray[np.uint8]) -> F64:
     return np.asarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB), dtype=np.float64)
 
@@ -424,4 +457,5 @@ def propose_landmarks(range_mm: NDArray[np.floating], rgb: NDArray[np.uint8], K:
         far = "left" if table_angle_deg > 0 else "right"
         for name in (f"{far}_eye_outer", f"{far}_mouth_corner"):
             out.pop(name, None)
+    _relative(f, out)
     return out

@@ -8,8 +8,9 @@ two virtual subjects × the three default views, for every landmark visible in a
     anthropometry), crista philtri ≤ 6, mid-philtrum ≤ 6, sublabiale ≤ 6 (only where the
     labiomental fold is seen); orbitale ≤ 4, rhinion ≤ 8, supraglabella ≤ 6 (placed by the same
     anthropometric rules the simulator uses: this checks the placement through the range
-    geometry, not the anatomy). tests/benchmarks/bench_landmark_proposer.py
-    reports the full distribution.
+    geometry, not the anatomy); metopion ≤ 6, and the points placed beside a found corner
+    (lateral orbit ≤ 16, supra-M2 / occlusal line / sub-M2 ≤ 18) inherit that corner's error.
+    tests/benchmarks/bench_landmark_proposer.py reports the full distribution.
 """
 
 from __future__ import annotations
@@ -25,7 +26,10 @@ MAX_PX = {"nose_tip": 5.0, "right_pupil": 2.0, "left_pupil": 2.0, "upper_lip_mid
           "right_eye_inner": 16.0, "right_eye_outer": 16.0, "left_eye_inner": 16.0, "left_eye_outer": 16.0,
           "chin": 22.0, "right_brow_inner": 26.0, "left_brow_inner": 26.0,
           "right_crista_philtri": 6.0, "left_crista_philtri": 6.0, "sublabiale": 6.0,
-          "right_orbitale": 4.0, "left_orbitale": 4.0, "mid_philtrum": 6.0, "rhinion": 8.0, "supraglabella": 6.0}
+          "right_orbitale": 4.0, "left_orbitale": 4.0, "mid_philtrum": 6.0, "rhinion": 8.0, "supraglabella": 6.0,
+          "metopion": 6.0, **{f"{side}_{name}": err for side in ("right", "left")
+                              for name, err in (("lateral_orbit", 16.0), ("supra_m2", 18.0),
+                                                ("occlusal_line", 18.0), ("sub_m2", 18.0))}}
 ALWAYS = ("nose_tip", "subnasale", "upper_lip_mid", "lower_lip_mid", "mid_philtrum", "rhinion", "supraglabella")
 
 
