@@ -1,6 +1,7 @@
 """Spike tests on analytic surfaces: the crease line away from edges, the registered image's
-reflectance edges as the place where spikes can be, and the free-space test's fallback surface
-where the other view has too few samples for its ICP quadric."""
+reflectance edges as the place where spikes can be, the free-space test's fallback surface
+where the other view has too few samples for its ICP quadric, the put-back of removals another
+view confirms as surface, and the recheck that finds the rest of a run of spikes."""
 
 from __future__ import annotations
 
