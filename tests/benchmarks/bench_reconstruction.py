@@ -111,8 +111,8 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         off_surface.append(np.abs(ev.signed_offsets(pts, truth.vertices_head, truth.faces)))
         caught.append(gone[sp])
     off, got, perp = np.concatenate(offset), np.concatenate(caught), np.concatenate(off_surface)
-    out["spikes"] = {"injected": inj, "removed_fraction": det / max(inj, 1),
-                     "good_removed_fraction": good_rm / max(good, 1),
+    out["spikes"] = {"injected": inj, "removed": det, "removed_fraction": det / max(inj, 1),
+                     "good": good, "good_removed": good_rm, "good_removed_fraction": good_rm / max(good, 1),
                      "by_injected_offset_mm": {
                          f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
                                         else None}
@@ -679,6 +679,11 @@ def main() -> None:
         "spikes_offset_1_1.5mm_removed_min": float(min(
             s["spikes"]["by_injected_offset_mm"]["1.0-1.5"]["removed_fraction"] for s in subs)),
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
+        # over all subjects' views together: the detection rate of the test set as a whole
+        "spikes_removed_pooled": sum(s["spikes"]["removed"] for s in subs) / max(sum(s["spikes"]["injected"]
+                                                                                     for s in subs), 1),
+        "good_removed_pooled": sum(s["spikes"]["good_removed"] for s in subs) / max(sum(s["spikes"]["good"]
+                                                                                        for s in subs), 1),
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
         "reduction_face_hausdorff_mm_max": worst(["reduction", "face_hausdorff_mm"]),
