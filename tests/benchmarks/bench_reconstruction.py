@@ -119,6 +119,9 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
                          for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
                          for k in [(off >= lo) & (off < hi)]},
                      "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
+                     # how far the spikes left in the mesh sit off the true surface (mm): what they cost
+                     "missed_off_surface_mm": sorted(round(float(x), 3) for x in perp[~got]),
+                     "missed_injected_offset_mm": sorted(round(float(x), 3) for x in off[~got]),
                      # spike-stage removals that another view saw as surface, put back after registration
                      "confirmed_restored": int(sum(f.get("confirmed_restored", 0)
                                                    for f in result.report["figures"]["spikes"].values()))}
