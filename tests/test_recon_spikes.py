@@ -1,7 +1,8 @@
 """Spike tests on analytic surfaces: the crease line away from edges, the registered image's
-reflectance edges as the place where spikes can be, the free-space test's fallback surface
-where the other view has too few samples for its ICP quadric, the put-back of removals another
-view confirms as surface, and the recheck that finds the rest of a run of spikes."""
+reflectance edges as the place where spikes can be (beside depth edges and away from them), the
+free-space test's fallback surface where the other view has too few samples for its ICP quadric,
+the put-back of removals another view confirms as surface, and the recheck that finds the rest of
+a run of spikes."""
 
 from __future__ import annotations
 
@@ -172,6 +173,32 @@ def test_weaker_verdicts_count_at_an_image_edge_beside_a_depth_edge() -> None:
     assert not blind.removed[spikes].any() and not plain.removed[spikes].any()
     assert seen.removed[spikes].all()
     assert not (seen.removed & ~blind.removed & ~spikes).any()
+
+
+def test_grid_line_verdict_counts_at_a_smaller_margin_at_an_image_edge_away_from_depth_edges() -> None:
+    """Away from depth edges, at a reflectance edge (a lip border along a groove), a sample in front
+    of the straight grid line along the groove by 0.8 mm (under ``crease_interior_mm``) and of its
+    5×5 surface by less than one threshold (0.4 mm) is a spike when its 3×3 median leans the same
+    way; with no edge in the image, or the rule off, it is not, and no good sample is removed."""
+    z = sphere_depth()
+    rng = np.random.default_rng(3)
+    zn = z + rng.normal(0, 0.01, z.shape)
+    zn[60:140, 99:102] += [0.6, 1.2, 0.6]  # a V-shaped groove, 1.2 mm deep at column 100
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[[80, 95, 110, 125], 100] = True
+    zn[spikes] -= 0.8  # 0.8 mm in front of the line along the groove, 0.39 mm in front of the 5×5 fit
+    assert not edge_samples(zn, SpikeConfig().edge_jump_mm)[60:140, 95:106].any()
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    flat = np.full((400, 400, 3), 150, dtype=np.uint8)
+    border = flat.copy()
+    border[:, 200:, 0] = 60  # the image's red drops at the groove
+    plain = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), flat)
+    seen = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), border)
+    assert not plain.removed.any()
+    assert seen.removed[spikes].all()
+    assert not (seen.removed & ~spikes).any()
+    off = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(interior_contrast=np.inf), border)
+    assert not off.removed[spikes].any()
 
 
 def _two_sphere_views(rng: np.random.Generator) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -30,7 +30,9 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   of its 3×3 median (over seven simulated subjects 116 fewer good samples and no spike lost; over
   seven others 115 fewer and one lost).
   Conversely, at an image edge beside a depth edge, where a fifth of the samples are spikes, a
-  weaker 5×5 verdict counts when the 3×3 median and the straightest grid line agree with it.
+  weaker 5×5 verdict counts when the 3×3 median and the straightest grid line agree with it; at an
+  image edge away from depth edges, standing in front of every nearly straight grid line counts at
+  a smaller margin when the 3×3 median and the 5×5 fit lean the same way.
 
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
@@ -76,7 +78,13 @@ class SpikeConfig:
     edge_contrast, agreed_factor, agreed_line_mm: an edge sample whose RGB contrast is above
     ``edge_contrast`` is a spike already when in front of its fit by ``agreed_factor`` thresholds,
     provided it is also in front of its 3×3 median and of its straightest grid line by more than
-    that line's curvature term less ``agreed_line_mm``.
+    that line's curvature term less ``agreed_line_mm``;
+    interior_contrast, interior_line_mm, interior_curvature_mm, interior_factor: a sample away from
+    edges whose RGB contrast is above ``interior_contrast`` is a spike already when in front of every
+    nearly straight grid line through it (curvature term below ``interior_curvature_mm``,
+    `nearest_straight_line`) by more than ``interior_line_mm`` (instead of ``crease_interior_mm``),
+    provided it is also in front of its 3×3 median and of its 5×5 fit by ``interior_factor``
+    thresholds.
     """
 
     radius_px: int = 2
@@ -99,6 +107,10 @@ class SpikeConfig:
     edge_contrast: float = 0.4
     agreed_factor: float = 0.65
     agreed_line_mm: float = 0.1
+    interior_contrast: float = 0.3
+    interior_line_mm: float = 0.6
+    interior_curvature_mm: float = 0.3
+    interior_factor: float = 0.2
 
 
 @dataclass
@@ -242,6 +254,25 @@ def crease_prediction(z: F64) -> tuple[F64, F64]:
     return best_p, best_k
 
 
+def nearest_straight_line(z: F64, max_curvature_mm: float) -> F64:
+    """(H, W) the leave-one-out 1-D prediction nearest the scanner (smallest z, mm) of each sample
+    among the grid lines through it that are nearly straight (curvature term of `crease_prediction`
+    below ``max_curvature_mm``); NaN where none is. A spike in a one-pixel groove is in front of the
+    line along the groove, and the lines across it are bent; a good sample on a one-pixel ridge is
+    in front of the straight lines across the ridge but not of the one along it, so a sample in
+    front of every straight line is not on a ridge. z: (H, W) depth (mm), NaN where missing or not
+    to be used.
+    """
+    nearest = np.full(z.shape, np.inf)
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a2, a1 = _shift(z, -2 * dv, -2 * du), _shift(z, -dv, -du)
+        b1, b2 = _shift(z, dv, du), _shift(z, 2 * dv, 2 * du)
+        with np.errstate(invalid="ignore"):
+            straight = np.abs(a2 + b2 - a1 - b1) * (2.0 / 3.0) < max_curvature_mm
+        nearest = np.where(straight, np.fmin(nearest, (-a2 + 4.0 * a1 + 4.0 * b1 - b2) / 6.0), nearest)
+    return np.where(np.isfinite(nearest), nearest, np.nan)
+
+
 def reflectance_contrast(rgb: NDArray[np.uint8], valid: BoolGrid) -> F64:
     """(H, W) reflectance-edge strength at each range pixel from the registered RGB image.
 
@@ -315,6 +346,16 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
                   & (fit.pred - z > config.agreed_factor * thr) & (med - z > 0.0)
                   & (line - z > curv - config.agreed_line_mm))
         flagged |= agreed
+        # away from depth edges, a reflectance edge raises the prior odds the same way: standing in
+        # front of every nearly straight grid line (not on a one-pixel ridge, which the line along it
+        # follows), with the 3×3 median and the 5×5 fit leaning the same way, is enough at a smaller
+        # margin than ``crease_interior_mm``; the lines keep the samples flagged so far, so that a
+        # one-pixel ridge whose neighbours were flagged is still followed by the line along it
+        nearest = nearest_straight_line(np.where(valid, z, np.nan), config.interior_curvature_mm)
+        inner = (in_mesh & ~flagged & ~edge & fit_ok & (contrast > config.interior_contrast)
+                 & (nearest - z > config.interior_line_mm) & (med - z > 0.0)
+                 & (fit.pred - z > config.interior_factor * thr))
+        flagged |= inner
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
