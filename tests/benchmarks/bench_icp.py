@@ -44,8 +44,9 @@ from simulator.head import sample_identity
 from simulator.sessions import write_simulated_session
 
 BASE = RegistrationConfig()
+DEFAULT = "default (inverse variance, quadric target, tukey)"
 VARIANTS: dict[str, RegistrationConfig] = {
-    "default (inverse variance, quadric target, tukey)": BASE,
+    DEFAULT: BASE,
     "confidence weights, sample target, huber 2.5": dataclasses.replace(
         BASE, icp_weights="confidence", icp_target="samples", icp_loss="huber", icp_loss_c=2.5),
     "inverse variance, sample target": dataclasses.replace(BASE, icp_target="samples"),
@@ -106,7 +107,7 @@ def subject(root: Path, seed: int, clean: bool, identity_seed: int | None = None
         cpu = time.process_time() - t0
         out[name] = {"cpu_s": cpu, "iterations": rep["iterations"],
                      "errors": ev.pose_errors(T, Tt, "front", CENTRE)}
-        if rc == BASE:
+        if name == DEFAULT:
             out[name]["sliding"] = {v: sliding(meshes, T, Tt, K, v) for v in T if v != "front"}
     return out
 
@@ -143,7 +144,7 @@ def main() -> None:
         subs = [v for k, v in res["subjects"].items() if k.endswith("-clean") == clean]
         res["summary"]["noise_free" if clean else "noise_0.1mm"] = spread(subs)
     if args.rescans:
-        res["rescans"] = {seed: {"summary": spread(r), "sliding_default": [x[next(iter(VARIANTS))]["sliding"]
+        res["rescans"] = {seed: {"summary": spread(r), "sliding_default": [x[DEFAULT]["sliding"]
                                                                           for x in r]}
                           for seed, r in rescans.items()}
     json.dump(res, sys.stdout, indent=1)
