@@ -68,11 +68,12 @@ def obj_text(model: FaceModel, mtl_name: str = MTL_NAME) -> str:
     """OBJ text with ``v`` and ``vt`` sharing indices (``f a/a b/b c/c``)."""
     lines = [f"# face model, model frame, mm; {len(model.vertices)} vertices, {len(model.faces)} faces",
              f"mtllib {mtl_name}", "usemtl face"]
-    v = "\n".join(f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in model.vertices)
-    vt = "\n".join(f"vt {a:.6f} {b:.6f}" for a, b in model.uv)
-    f1 = model.faces + 1
-    f = "\n".join(f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in f1)
-    return "\n".join([*lines, v, vt, f, ""])
+    # one %-format over the whole array: a generator of f-strings took 0.3 s at 28k vertices
+    v = ("v %.5f %.5f %.5f\n" * len(model.vertices)) % tuple(np.asarray(model.vertices, np.float64).ravel())
+    vt = ("vt %.6f %.6f\n" * len(model.uv)) % tuple(np.asarray(model.uv, np.float64).ravel())
+    f1 = np.repeat(np.asarray(model.faces, np.int64) + 1, 2, axis=1)
+    f = ("f %d/%d %d/%d %d/%d\n" * len(f1)) % tuple(f1.ravel().tolist())
+    return "\n".join(lines) + "\n" + v + vt + f
 
 
 def save_face_model(out_dir: Path | str, model: FaceModel) -> list[Path]:

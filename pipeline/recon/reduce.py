@@ -18,6 +18,7 @@ triangle quality there is the full mesh's.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,7 @@ import pyfqmr
 from numpy.typing import NDArray
 
 from pipeline.recon.edit import boundary_edges
-from pipeline.recon.metrics import MeshDistance, closest_on_triangles, summary
+from pipeline.recon.metrics import MeshDistance, closest_among, summary
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -105,34 +106,28 @@ def _decimate_to_count(vertices: F64, faces: I64, held: NDArray[np.bool_], n_tar
 
 def exact_distances(mesh: MeshDistance, points: F64, upper: F64) -> tuple[F64, I64]:
     """Exact distance (mm) of each point to ``mesh`` and its nearest triangle, given an upper bound
-    ``upper`` of each (e.g. a k-nearest-centroid search). Every triangle that can be nearer than
-    the bound, |p − centroid| − (centroid-to-vertex radius) ≤ bound, is tested; a k-nearest-centroid
-    search alone misses a large triangle whose centroid is far while its surface is near."""
+    ``upper`` of each (e.g. a k-nearest-centroid search). Every triangle whose centroid lies within
+    the bound plus the largest centroid-to-vertex radius is tested; a k-nearest-centroid search
+    alone misses a large triangle whose centroid is far while its surface is near."""
     tri = mesh.v[mesh.f]
-    c = tri.mean(axis=1)
-    r = np.linalg.norm(tri - c[:, None], axis=2).max(axis=1)
-    p = np.asarray(points, np.float64)
-    cand = mesh.tree.query_ball_point(p, upper + r.max() + 1e-9)
-    row = np.repeat(np.arange(len(p)), [len(x) for x in cand])
-    t = np.concatenate([np.asarray(x, np.int64) for x in cand]) if len(row) else np.zeros(0, np.int64)
-    keep = np.linalg.norm(c[t] - p[row], axis=1) - r[t] <= upper[row] + 1e-9
-    row, t = row[keep], t[keep]
-    q = closest_on_triangles(p[row], tri[t, 0], tri[t, 1], tri[t, 2])
-    dd = np.linalg.norm(q - p[row], axis=1)
-    d = np.full(len(p), np.inf)
-    np.minimum.at(d, row, dd)
-    best = np.zeros(len(p), np.int64)
-    hit = dd <= d[row]
-    best[row[hit]] = t[hit]
+    r_max = float(np.linalg.norm(tri - mesh.centroids[:, None], axis=2).max())
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    cand = mesh.tree.query_ball_point(p, upper + r_max + 1e-9, workers=-1)
+    ptr = np.concatenate([[0], np.cumsum([len(x) for x in cand])]).astype(np.int64)
+    idx = np.fromiter(itertools.chain.from_iterable(cand), dtype=np.int64, count=int(ptr[-1]))
+    _, d, best = closest_among(p, mesh.v, mesh.f, ptr, idx)
     return d, best
 
 
-def mesh_distances(src: F64, v: F64, f: I64, exact_above: float, k: int = QUICK_K) -> tuple[F64, I64]:
-    """Distance (mm) of every src point to the mesh (v, f) and its nearest triangle: a quick upper
-    bound (k nearest centroids) everywhere, replaced by the exact distance where it exceeds
-    ``exact_above``. So every value is ≥ the true one and exact where it matters for a bound."""
-    mesh = MeshDistance(v, f, k=k)
+def mesh_distances(src: F64, mesh: MeshDistance, exact_above: float | None = None,
+                   exact_fraction: float = 0.01) -> tuple[F64, I64]:
+    """Distance (mm) of every src point to ``mesh`` and its nearest triangle: a quick upper bound
+    (the mesh's k nearest centroids) everywhere, replaced by the exact distance where it exceeds
+    ``exact_above`` (None: for the ``exact_fraction`` largest bounds). So every value is ≥ the true
+    one and exact where it matters for a bound."""
     _, d, tri = mesh.closest(src)
+    if exact_above is None:
+        exact_above = float(np.quantile(d, 1.0 - exact_fraction)) if len(d) else 0.0
     over = d > exact_above
     if over.any():
         d[over], tri[over] = exact_distances(mesh, src[over], d[over])
@@ -156,10 +151,11 @@ def reduce_mesh(vertices: F64, faces: I64, config: ReduceConfig) -> ReduceResult
     held = np.zeros(len(f_in), dtype=bool)
     passes: list[dict[str, float | int]] = []
     v_out, f_out = _decimate_to_count(v_in, f_in, held, n_target, config)
+    full = MeshDistance(v_in, f_in, k=QUICK_K)
     for _ in range(config.repair_passes + 1 if config.max_error_mm > 0 else 0):
         bound = config.max_error_mm
-        d_fr, _ = mesh_distances(v_in, v_out, f_out, bound)
-        d_rf, tri_rf = mesh_distances(v_out, v_in, f_in, bound)
+        d_fr, _ = mesh_distances(v_in, MeshDistance(v_out, f_out, k=QUICK_K), bound)
+        d_rf, tri_rf = mesh_distances(v_out, full, bound)
         passes.append({"held_faces": int(held.sum()), "max_full_to_reduced_mm": float(d_fr.max()),
                        "max_reduced_to_full_mm": float(d_rf.max())})
         bad_full = np.flatnonzero(d_fr > bound)
@@ -192,18 +188,16 @@ def reduction_error(full_v: F64, full_f: I64, red_v: F64, red_f: I64, stride: in
     than k others) and are made exact for the ``exact_fraction`` largest of them, so the maxima
     (Hausdorff) are exact unless that many points were all overestimated."""
 
-    def dist(src: F64, v: F64, f: I64) -> F64:
-        quick = MeshDistance(v, f, k=k).distance(src)
-        level = float(np.quantile(quick, 1.0 - exact_fraction)) if len(quick) else 0.0
-        return mesh_distances(src, v, f, level, k)[0]
+    def dist(src: F64, mesh: MeshDistance) -> F64:
+        return mesh_distances(src, mesh, exact_fraction=exact_fraction)[0]
 
-    d_fr = dist(full_v[::stride], red_v, red_f)
-    d_rf = dist(red_v[::stride], full_v, full_f)
+    d_fr = dist(full_v[::stride], MeshDistance(red_v, red_f, k=k))
+    d_rf = dist(red_v[::stride], MeshDistance(full_v, full_f, k=k))
     fb = np.unique(boundary_edges(full_f))
     rb_e = boundary_edges(red_f)
     # border vertices of the full mesh against the reduced border polyline (as thin triangles)
     seg = np.concatenate([rb_e, rb_e[:, :1]], axis=1)
-    d_border = dist(full_v[fb], red_v, seg) if len(seg) else np.zeros(0)
+    d_border = dist(full_v[fb], MeshDistance(red_v, seg, k=k)) if len(seg) else np.zeros(0)
     return {"full_to_reduced": summary(d_fr), "reduced_to_full": summary(d_rf),
             "rms_mm": float(np.sqrt(np.mean(d_fr**2))),
             "hausdorff_mm": float(max(d_fr.max(), d_rf.max())),
