@@ -300,12 +300,13 @@ def _rgb_image(color401: NDArray[np.uint8], depth401: F32, s: Mapping[str, float
                         borderType=cv2.BORDER_REPLICATE)[:-1, :-1]
     gain = 10.0 ** (s["gain_db"] / 20.0)
     exposure = s["exposure_ms"] / 8.0 * gain * float(np.exp(cfg.rgb_exposure_jitter * rng.standard_normal()))
-    img = cv2.multiply(box, (1.45 * exposure, 1.45 * exposure, 1.45 * exposure, 0.0))
+    # float32 in, float32 out (the asarray only tells the type checker)
+    img = np.asarray(cv2.multiply(box, (1.45 * exposure, 1.45 * exposure, 1.45 * exposure, 0.0)), dtype=np.float32)
     centre = depth401[SAMPLES // 2 - 20:SAMPLES // 2 + 21, SAMPLES // 2 - 20:SAMPLES // 2 + 21]
     zc = float(np.nanmedian(centre)) if np.isfinite(centre).any() else s["focus_mm"]
     blur_px = 0.8 * abs(zc - s["focus_mm"]) / cfg.depth_of_field_mm
     if blur_px > 0.3:
-        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_px), dtype=np.float32)
     start = int(rng.integers(0, len(noise_bank) - RGB_PIXELS * 3))
     noise = noise_bank[start:start + RGB_PIXELS * 3].reshape(img.shape)
     # Shot noise ∝ sqrt(signal) and read noise, both amplified by the gain (units: 0…255).

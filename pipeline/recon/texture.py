@@ -184,6 +184,7 @@ def nearest_known(known: NDArray[np.bool_]) -> NDArray[np.int64]:
     """Flat index (H·W,) of the nearest ``known`` texel of every texel (itself where known)."""
     _, lab = cv2.distanceTransformWithLabels((~known).astype(np.uint8), cv2.DIST_L2, 5,
                                              labelType=cv2.DIST_LABEL_PIXEL)
+    lab = np.asarray(lab, dtype=np.int64)
     order = np.zeros(int(lab.max()) + 1, dtype=np.int64)
     src = np.flatnonzero(known.ravel())
     order[lab.ravel()[src]] = src  # labels number the known texels in scan order
