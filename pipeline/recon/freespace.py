@@ -87,12 +87,13 @@ class FreeSpaceResult:
     report: dict[str, object] = field(default_factory=dict)
 
 
-def target_quadrics(view: IcpView, min_support: int) -> tuple[F64 | None, BoolGrid]:
+def target_quadrics(view: IcpView, min_support: int, spikes: SpikeConfig | None = None
+                    ) -> tuple[F64 | None, BoolGrid]:
     """(H, W, 6) local quadratics of a view's surface (`spikes.LocalFit.coef`, range pixels about each
     sample): the ICP's, and where it has none (too few neighbours: beside the view's holes and
     silhouettes, where other views' spikes are looked for) the robust fit of the samples there with
-    at least ``min_support`` inliers; and (H, W) which are those fallback fits. None if the view has
-    no quadrics (ICP on raw samples)."""
+    at least ``min_support`` inliers (fitted with ``spikes``, the session's spike settings); and
+    (H, W) which are those fallback fits. None if the view has no quadrics (ICP on raw samples)."""
     none = np.zeros(view.usable.shape, dtype=bool)
     if view.quadric is None or min_support <= 0:
         return view.quadric, none
@@ -101,7 +102,7 @@ def target_quadrics(view: IcpView, min_support: int) -> tuple[F64 | None, BoolGr
     need = valid & ~np.isfinite(view.quadric[..., 0])
     if not need.any():
         return view.quadric, none
-    fit = local_fit(np.where(valid, z, np.nan), valid, SpikeConfig(), float(np.median(view.sigma_mm[valid])),
+    fit = local_fit(np.where(valid, z, np.nan), valid, spikes or SpikeConfig(), float(np.median(view.sigma_mm[valid])),
                     only=need, include_centre=True)
     assert fit.coef is not None
     ok = need & (fit.support >= min_support)
@@ -151,17 +152,20 @@ def _cross_view(a: str, pa: F64, sa: F64, views: dict[str, IcpView], targets: di
 
 
 def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
-                          config: FreeSpaceConfig, views: dict[str, IcpView] | None = None) -> dict[str, BoolGrid]:
+                          config: FreeSpaceConfig, views: dict[str, IcpView] | None = None,
+                          spikes: SpikeConfig | None = None) -> dict[str, BoolGrid]:
     """(H, W) per view: samples lying in front of another view's surface along that view's rays.
-    ``views``: the meshes prepared as for ICP (`register.prepare_icp_view`), if at hand."""
+    ``views``: the meshes prepared as for ICP (`register.prepare_icp_view`), if at hand; ``spikes``:
+    the session's spike settings (edge test and fallback fits; None: the defaults)."""
+    spikes = spikes or SpikeConfig()
     if views is None:
         views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
-    targets = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
+    targets = {v: target_quadrics(vb, config.fallback_support, spikes) for v, vb in views.items()}
     out: dict[str, BoolGrid] = {}
     for a, va in views.items():
         cand = va.usable
         if config.edges_only:
-            cand = cand & edge_samples(va.points[..., 2], SpikeConfig().edge_jump_mm)
+            cand = cand & edge_samples(va.points[..., 2], spikes.edge_jump_mm)
         flag = np.zeros(int(cand.sum()), dtype=bool)
         for ahead, sigma, _, _, seen in _cross_view(a, va.points[cand], va.sigma_mm[cand], views, targets,
                                                  T_model_from_scanner, K, config):
@@ -173,7 +177,8 @@ def free_space_violations(meshes: dict[str, RangeMesh], T_model_from_scanner: di
 
 
 def confirmed_samples(raw: dict[str, RangeMesh], removed: dict[str, BoolGrid], T_model_from_scanner: dict[str, F64],
-                      K: Intrinsics, config: FreeSpaceConfig, views: dict[str, IcpView]) -> dict[str, BoolGrid]:
+                      K: Intrinsics, config: FreeSpaceConfig, views: dict[str, IcpView],
+                      spikes: SpikeConfig | None = None) -> dict[str, BoolGrid]:
     """(H, W) per view: samples the spike stage removed that another view confirms as surface.
 
     raw: the views as measured (before the spike stage); removed: the spike stage's removals;
@@ -184,7 +189,7 @@ def confirmed_samples(raw: dict[str, RangeMesh], removed: dict[str, BoolGrid], T
     sees 0.7–2.8 mm across it. The spike stage's false alarms sit where its local surface cannot
     follow the shape (creases, ridges, silhouettes), which another view often sees on a smooth part.
     """
-    targets = {v: target_quadrics(vb, config.fallback_support) for v, vb in views.items()}
+    targets = {v: target_quadrics(vb, config.fallback_support, spikes) for v, vb in views.items()}
     behind, front = config.confirm_band
     out: dict[str, BoolGrid] = {}
     for a, m in raw.items():
@@ -213,7 +218,8 @@ def confirmed_samples(raw: dict[str, RangeMesh], removed: dict[str, BoolGrid], T
 def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner: dict[str, F64], K: Intrinsics,
                              mesh_config: RangeMeshConfig, config: FreeSpaceConfig,
                              views: dict[str, IcpView] | None = None, raw: dict[str, RangeMesh] | None = None,
-                             spike_removed: dict[str, BoolGrid] | None = None) -> FreeSpaceResult:
+                             spike_removed: dict[str, BoolGrid] | None = None,
+                             spikes: SpikeConfig | None = None) -> FreeSpaceResult:
     """Stage 3b: flag free-space violations with the registered poses and correct them (refill along
     the sample's ray onto its neighbours' quadratic, or delete). ``views`` as for
     `free_space_violations`. With ``spike_removed`` (the spike stage's removals) the samples beside
@@ -222,11 +228,13 @@ def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner:
     removals and rechecked samples another view confirms as surface are kept or put back as
     measured (`confirmed_samples`, when ``config.confirm``), and ``excluded`` is then every present
     sample, not removed, in no triangle of the output. ``removed``: free-space violations and
-    rechecked samples; ``restored``: the spike stage's removals put back."""
+    rechecked samples; ``restored``: the spike stage's removals put back. ``spikes``: the session's
+    spike settings, for every fit and edge test here (None: the defaults)."""
+    spike_cfg = spikes or SpikeConfig()
     if config.enabled:
         if views is None:
             views = {v: prepare_icp_view(m, RegistrationConfig()) for v, m in meshes.items()}
-        flags = free_space_violations(meshes, T_model_from_scanner, K, config, views)
+        flags = free_space_violations(meshes, T_model_from_scanner, K, config, views, spike_cfg)
     else:
         flags = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
     rechecked = {v: np.zeros(m.valid.shape, dtype=bool) for v, m in meshes.items()}
@@ -234,12 +242,12 @@ def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner:
         # the neighbours of every removal, judged again without any removed sample in their fits
         for v, m in meshes.items():
             rechecked[v] = recheck_beside(m.points[..., 2], spike_removed[v] | flags[v], m.noise_mm,
-                                          m.confidence > 0, SpikeConfig(), config.recheck_factor) & ~flags[v]
+                                          m.confidence > 0, spike_cfg, config.recheck_factor) & ~flags[v]
     restore = config.enabled and config.confirm and raw is not None and spike_removed is not None
     if restore:
         assert raw is not None and spike_removed is not None and views is not None
         confirmed = confirmed_samples(raw, {v: spike_removed[v] | rechecked[v] for v in meshes}, T_model_from_scanner,
-                                      K, config, views)
+                                      K, config, views, spike_cfg)
         # a sample in front of some view's surface stays removed whatever another view says
         restored = {v: confirmed[v] & spike_removed[v] & ~flags[v] for v in meshes}
         rechecked = {v: rechecked[v] & ~confirmed[v] for v in meshes}
@@ -249,7 +257,6 @@ def remove_free_space_spikes(meshes: dict[str, RangeMesh], T_model_from_scanner:
     out: dict[str, RangeMesh] = {}
     refilled: dict[str, int] = {}
     excluded: dict[str, BoolGrid] = {}
-    spike_cfg = SpikeConfig()
     for v, m in meshes.items():
         f = flags[v]
         pts = m.points

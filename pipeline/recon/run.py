@@ -248,10 +248,11 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     figures["registration"] = reg.report
     # 3b. cross-view spike test with the registered poses (counted with the stage-2 removals)
     fs, k_fs, _ = timed("freespace", lambda: cache.run(
-        "freespace", (cfg.freespace, cfg.range_mesh), {"registration": k_reg, **{f"spikes_{n}": k for n, k in
-                                                                                 spike_keys.items()}},
+        "freespace", (cfg.freespace, cfg.range_mesh, cfg.spikes),
+        {"registration": k_reg, **{f"spikes_{n}": k for n, k in spike_keys.items()}},
         lambda: remove_free_space_spikes(meshes, reg.T_final, K, cfg.range_mesh, cfg.freespace,
-                                         prepared() if cfg.freespace.enabled else None, raw_meshes, spike_masks)))
+                                         prepared() if cfg.freespace.enabled else None, raw_meshes, spike_masks,
+                                         cfg.spikes)))
     assert isinstance(fs, FreeSpaceResult)
     for n in meshes:
         meshes[n], spike_masks[n] = fs.meshes[n], (spike_masks[n] & ~fs.restored[n]) | fs.removed[n]
