@@ -93,7 +93,7 @@ class MeshDistance:
         self.v = np.asarray(vertices, dtype=np.float64)
         self.f = np.asarray(faces, dtype=np.int64)
         self.centroids = (self.v[self.f[:, 0]] + self.v[self.f[:, 1]] + self.v[self.f[:, 2]]) / 3.0
-        self.tree = cKDTree(self.centroids)
+        self.tree = cKDTree(self.centroids, balanced_tree=False)  # median splits: slower to build, no faster here
         self.k = min(k, len(self.f))
 
     def closest(self, points: F64) -> tuple[F64, F64, NDArray[np.int64]]:

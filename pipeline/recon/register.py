@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.optimize import minimize
@@ -223,14 +224,31 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
     return out
 
 
+@njit(cache=True, nogil=True)
 def rotvec_matrix(w: F64) -> F64:
-    """Rotation matrix of a rotation vector (rad), Rodrigues' formula (Powell evaluates it thousands
-    of times; scipy's Rotation costs 10× more per call)."""
-    th = float(np.sqrt(w @ w))
+    """Rotation matrix of a rotation vector (rad), Rodrigues' formula."""
+    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-12:
         return np.eye(3) + K
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
+@njit(cache=True, nogil=True)
+def _landmark_energy(x: F64, rel: F64, centre: F64, dst: F64, W: F64, prior: F64) -> float:
+    """Eq. 1 in its Mahalanobis form plus the prior: Σ rᵢᵀ Wᵢ rᵢ + Σ priorⱼ xⱼ², with
+    rᵢ = R(x[:3]) relᵢ + centre + x[3:] − dstᵢ (compiled: Powell calls it thousands of times)."""
+    R = rotvec_matrix(x[:3])
+    e = 0.0
+    r = np.empty(3)
+    for i in range(rel.shape[0]):
+        for a in range(3):
+            r[a] = R[a, 0] * rel[i, 0] + R[a, 1] * rel[i, 1] + R[a, 2] * rel[i, 2] + centre[a] + x[3 + a] - dst[i, a]
+        for a in range(3):
+            e += r[a] * (W[i, a, 0] * r[0] + W[i, a, 1] * r[1] + W[i, a, 2] * r[2])
+    for j in range(6):
+        e += prior[j] * x[j] * x[j]
+    return e
 
 
 def rotvec_T(x: F64, centre: F64) -> F64:
@@ -268,15 +286,14 @@ def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
     W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
     pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
 
-    rel = src - centre
-
-    def energy(x: F64) -> float:
-        r = rel @ rotvec_matrix(x[:3]).T + (centre + x[3:6]) - dst  # = apply(rotvec_T(x, centre), src) - dst
-        return float(np.einsum("ni,nij,nj->", r, W, r) + pr @ (x * x))
-
-    res = minimize(energy, np.zeros(6), method="Powell", options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
+    # apply(rotvec_T(x, centre), src) − dst = R (src − centre) + centre + t − dst
+    args = (np.ascontiguousarray(src - centre), centre, np.ascontiguousarray(dst, dtype=np.float64),
+            np.ascontiguousarray(W, dtype=np.float64), pr)
+    res = minimize(_landmark_energy, np.zeros(6), args=args, method="Powell",
+                   options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
     # Powell's line searches stop at the tolerance; a second start from its answer polishes it
-    res2 = minimize(energy, res.x, method="Powell", options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
+    res2 = minimize(_landmark_energy, res.x, args=args, method="Powell",
+                    options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
     T = rotvec_T(res2.x, centre)
     return T, {"energy_mm2": float(res2.fun), "evaluations": int(res.nfev + res2.nfev),
                "converged": bool(res.success and res2.success)}
@@ -473,6 +490,7 @@ class IcpView:
     confidence: F64
     sigma_mm: F64
     usable: NDArray[np.bool_]
+    attrs: F64  # (H, W, 6): normals, usable (0/1), sigma_mm, confidence, sampled together by the other views
 
 
 def prepare_icp_view(mesh: RangeMesh, config: RegistrationConfig) -> IcpView:
@@ -502,8 +520,10 @@ def prepare_icp_view(mesh: RangeMesh, config: RegistrationConfig) -> IcpView:
             surface = np.where(valid[..., None], pts * scale[..., None], np.nan)
     # icp_edge_px > 0 leaves out samples that close to a hole or depth jump (measured: no gain)
     usable = valid & (ndimage.distance_transform_edt(valid) > config.icp_edge_px)
+    attrs = np.concatenate([mesh.normals, usable[..., None].astype(np.float64), sigma[..., None],
+                            np.nan_to_num(mesh.confidence)[..., None]], axis=-1)
     return IcpView(points=pts, surface=surface, quadric=quadric, normals=mesh.normals,
-                   confidence=mesh.confidence, sigma_mm=sigma, usable=usable)
+                   confidence=mesh.confidence, sigma_mm=sigma, usable=usable, attrs=attrs)
 
 
 def sample_quadrics(quadric: F64, uv: F64, K: Intrinsics) -> tuple[F64, NDArray[np.bool_]]:
@@ -527,7 +547,7 @@ def sample_quadrics(quadric: F64, uv: F64, K: Intrinsics) -> tuple[F64, NDArray[
     return pixel_rays(uv, K) * z[:, None], ok
 
 
-def _pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
+def pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
                           reject_mm: float, config: RegistrationConfig) -> tuple[F64, F64, F64, F64]:
     """Projective association: A's samples projected into B's range grid, B's surface sampled there.
     Returns model-frame p_a, q_b, the symmetric normal and each residual's weight (with
@@ -542,11 +562,9 @@ def _pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrins
     uv = project_points(apply(invert(Tb), pm), K)
     # lookup along B's ray through p keeps the in-plane offset p − q small, so normal noise adds little
     qb, ok_q = sample_grid(vb.surface, uv) if vb.quadric is None else sample_quadrics(vb.quadric, uv, K)
-    nb, ok_n = sample_grid(vb.normals, uv)
-    ub, _ = sample_grid(vb.usable[..., None].astype(np.float64), uv)
-    sb, _ = sample_grid(np.stack([vb.sigma_mm, vb.confidence], axis=-1), uv)
-    ok = ok_q & ok_n & (ub[:, 0] > 0.999)
-    qb, nb, sb, cb = qb[ok], nb[ok], sb[ok, 0], sb[ok, 1]
+    ab, ok_n = sample_grid(vb.attrs, uv)
+    ok = ok_q & ok_n & (ab[:, 3] > 0.999)
+    qb, nb, sb, cb = qb[ok], ab[ok, :3], ab[ok, 4], ab[ok, 5]
     nb /= np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
     qm = apply(Tb, qb)
     nbm = nb @ Tb[:3, :3].T
@@ -611,7 +629,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics, c
         for a, b in pairs:
             if a not in col and b not in col:
                 continue
-            pm, qm, n, w = _pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
+            pm, qm, n, w = pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
             counts[f"{a}->{b}"] = len(pm)
             if len(pm) == 0:
                 continue
@@ -664,7 +682,7 @@ def icp_joint(meshes: dict[str, RangeMesh], T0: dict[str, F64], K: Intrinsics, c
                                     f"(last step {history[-1]['step_deg']:.4f}°)")
     per_pair = {}
     for a, b in pairs:
-        pm, qm, n, _ = _pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
+        pm, qm, n, _ = pair_correspondences(views[a], views[b], T[a], T[b], K, config.icp_stride, reject, config)
         if len(pm):
             r = np.sum((pm - qm) * n, axis=1)
             per_pair[f"{a}->{b}"] = {"correspondences": len(pm), "rms_mm": float(np.sqrt(np.mean(r**2))),

@@ -32,8 +32,8 @@ from pipeline.recon import evaluate as ev
 from pipeline.recon.rangemesh import range_to_mesh
 from pipeline.recon.register import (
     RegistrationConfig,
-    _pair_correspondences,
     icp_joint,
+    pair_correspondences,
     prepare_icp_view,
     register_landmarks,
 )
@@ -70,7 +70,7 @@ def sliding(meshes: dict[str, Any], T: dict[str, np.ndarray], Tt: dict[str, np.n
     rc = RegistrationConfig()
     Ttrue = {v: T["front"] @ invert(Tt["front"]) @ Tt[v] for v in T}
     va, vb = prepare_icp_view(meshes[view], rc), prepare_icp_view(meshes["front"], rc)
-    pm, _, n, w = _pair_correspondences(va, vb, Ttrue[view], Ttrue["front"], K, 1, rc.icp_reject_min_mm, rc)
+    pm, _, n, w = pair_correspondences(va, vb, Ttrue[view], Ttrue["front"], K, 1, rc.icp_reject_min_mm, rc)
     c0 = pm.mean(axis=0)
     J = np.hstack([np.cross(pm - c0, n) / 50.0, n])  # rotation (rad) × 50 mm: motion at the overlap's radius
     evals, evecs = np.linalg.eigh(J.T @ (J * w[:, None]))

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.geometry import apply, invert, range_to_points
 from pipeline.recon import evaluate as ev
 from pipeline.recon.metrics import MeshDistance
-from pipeline.recon.reduce import mesh_distances, reduction_error
+from pipeline.recon.reduce import QUICK_K, mesh_distances, reduction_error
 from pipeline.recon.run import ReconConfig, ReconResult, reconstruct
 from pipeline.render import Lighting, Renderer
 from pipeline.session_format import read_session
@@ -134,9 +134,11 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
                         **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
     # the same inside the face region (the worst vertices overall sit in folds beside the ears)
     rv_h = head_frame(result, truth, result.model.vertices)
-    d_fr = mesh_distances(fm.vertices[face], result.model.vertices, result.model.faces, REDUCTION_EXACT_MM)[0]
+    d_fr = mesh_distances(fm.vertices[face], MeshDistance(result.model.vertices, result.model.faces, k=QUICK_K),
+                          REDUCTION_EXACT_MM)[0]
     rface = face_region(truth, rv_h)
-    d_rf = mesh_distances(result.model.vertices[rface], fm.vertices, fm.faces, REDUCTION_EXACT_MM)[0]
+    d_rf = mesh_distances(result.model.vertices[rface], MeshDistance(fm.vertices, fm.faces, k=QUICK_K),
+                          REDUCTION_EXACT_MM)[0]
     out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
     out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
     out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
@@ -579,7 +581,8 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
         t0 = time.perf_counter()
         tg, n_vox = tsdf_grid(r, session.calibration.range_intrinsics, vox)
         t_fuse = time.perf_counter() - t0
-        tm = _full_mesh(edit_grid(tg, ReconConfig().merge.spacing_mm, ReconConfig().edit))
+        tm = _full_mesh(edit_grid(tg, ReconConfig().merge.spacing_mm, ReconConfig().edit),
+                        ReconConfig().edit.min_island_mm2)
         out["merge"][f"TSDF, {vox} mm voxels (band ±3 mm)"] = {
             **merge_figures(r, truth, tm.vertices, tm.filled, flat, wy), "voxels_in_band": n_vox,
             "fusion_s": t_fuse}
