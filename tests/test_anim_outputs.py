@@ -146,7 +146,8 @@ def test_glb_is_valid_gltf2_with_texture_targets_and_animation(result: tuple[Pat
     assert len(prim["targets"]) == len(names) == len(doc["meshes"][0]["weights"])
     model_v = np.array([[float(c) for c in ln.split()[1:4]] for ln in
                         (root / "model" / "face.obj").read_text().splitlines() if ln.startswith("v ")])
-    assert np.allclose(pos, model_v, atol=1e-3)
+    # the model's vertices first, then the lip cut's lower copies and the mouth bag (pipeline.anim.mouth)
+    assert len(pos) > len(model_v) and np.allclose(pos[: len(model_v)], model_v, atol=1e-3)
     deltas = [accessor_array(doc, binchunk, t["POSITION"]) for t in prim["targets"][:2]]
     for d, t in zip(deltas, prim["targets"][:2], strict=True):
         a = doc["accessors"][t["POSITION"]]

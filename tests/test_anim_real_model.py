@@ -76,7 +76,9 @@ def test_physics_runs_on_the_decimated_mesh(animated: tuple[Path, FaceModel, dic
     _, model, s = animated
     assert len(model.faces) > 5 * SIM_ELEMENTS                    # the input really is the fine mesh
     assert abs(s["tissue_elements"] - SIM_ELEMENTS) <= 0.05 * SIM_ELEMENTS
-    assert s["render_mesh"] == {"vertices": len(model.vertices), "triangles": len(model.faces)}
+    r = s["render_mesh"]
+    assert (r["input_vertices"], r["input_triangles"]) == (len(model.vertices), len(model.faces))
+    assert r["lip_cut_copies"] > 0 and r["mouth_bag_triangles"] > 0 and r["vertices"] > len(model.vertices)
     assert s["simulation_mesh"]["landmark_snap_max_mm"] < 1.0
     assert s["embedding"]["max_offset_mm"] < 2.0                  # decimation error, not a misbinding
 
@@ -155,7 +157,8 @@ def test_render_mesh_motion_is_bounded(animated: tuple[Path, FaceModel, dict[str
     doc, binchunk = read_glb((root / "out" / "face_animated.glb").read_bytes())
     prim = doc["meshes"][0]["primitives"][0]
     pos = accessor_array(doc, binchunk, prim["attributes"]["POSITION"])
-    assert len(pos) == len(model.vertices) and np.allclose(pos, model.vertices, atol=1e-3)
+    n = len(model.vertices)                  # then the lip cut's copies and the mouth bag
+    assert len(pos) > n and np.allclose(pos[:n], model.vertices, atol=1e-3)
     assert doc["meshes"][0]["extras"]["targetNames"][:2] == list(EXPRESSIONS)
     for t in prim["targets"][:2]:
         d = np.linalg.norm(accessor_array(doc, binchunk, t["POSITION"]), axis=1)
@@ -174,10 +177,10 @@ def test_render_mesh_motion_is_bounded(animated: tuple[Path, FaceModel, dict[str
 @pytest.mark.slow
 def test_glb_of_the_real_face_passes_the_khronos_validator(
         animated: tuple[Path, FaceModel, dict[str, Any]]) -> None:
-    root, model, _ = animated
+    root, _, s = animated
     report = khronos_validate(root / "out" / "face_animated.glb")
     assert_valid_gltf(report)
-    assert report["info"]["totalVertexCount"] == len(model.vertices)
+    assert report["info"]["totalVertexCount"] == s["render_mesh"]["vertices"]
 
 
 @pytest.mark.slow
@@ -198,7 +201,9 @@ def test_embedding_reproduces_the_rest_mesh(animated: tuple[Path, FaceModel, dic
     _, model, _ = animated
     face = sim.face
     epi = face.skin.rest[: face.skin.nv]
-    assert np.abs(sim.render_positions(face.skin.rest) - model.vertices).max() < 1e-6
+    mesh = sim.mesh
+    assert np.array_equal(mesh.vertices[: len(model.vertices)], model.vertices)
+    assert np.abs(sim.render_positions(face.skin.rest) - mesh.vertices).max() < 1e-6
     lm = np.array([model.landmarks[k] for k in face.landmark_names])
     assert np.abs(deform(sim.landmarks, epi, face.skin.surface_faces) - lm).max() < 1e-6
     # a rigid motion of the simulation carries the fine mesh rigidly
@@ -206,4 +211,4 @@ def test_embedding_reproduces_the_rest_mesh(animated: tuple[Path, FaceModel, dic
     R = np.array([[c, 0.0, sn], [0.0, 1.0, 0.0], [-sn, 0.0, c]])
     t = np.array([3.0, -2.0, 1.0])
     moved = sim.render_positions(epi @ R.T + t)
-    assert np.abs(moved - (model.vertices @ R.T + t)).max() < 1e-6
+    assert np.abs(moved - (mesh.vertices @ R.T + t)).max() < 1e-6

@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 from pipeline.anim.apng import encode_apng
 from pipeline.anim.embed import Embedding, bind, deform
 from pipeline.anim.errors import AnimationError
-from pipeline.anim.face import Face, FaceConfig, build_face
+from pipeline.anim.face import LIP_BAND_MM, Face, FaceConfig, build_face
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS, controls_from_aus, parse_timeline
+from pipeline.anim.mouth import RenderMesh, build_render_mesh
 from pipeline.anim.simulate import FRAME_S, run_timeline, run_to_equilibrium
 from pipeline.anim.skin import weld_vertices
 from pipeline.face_model import FaceModel, load_face_model
@@ -90,26 +91,29 @@ def _camera(model: FaceModel, yaw_deg: float) -> tuple[Intrinsics, F64]:
     return K, T
 
 
-def render_views(model: FaceModel, positions: Sequence[F64], yaws: Sequence[float]) -> list[list[NDArray[np.uint8]]]:
-    """Renders [frame][view] (RGB uint8) of the textured face at each set of vertex positions."""
+def render_views(model: FaceModel, mesh: RenderMesh, positions: Sequence[F64],
+                 yaws: Sequence[float]) -> list[list[NDArray[np.uint8]]]:
+    """Renders [frame][view] (RGB uint8) of the textured render ``mesh`` at each set of its vertex
+    positions (N, 3) mm, with cameras framed on the ``model``."""
     from pipeline.render import Lighting, Renderer
 
+    faces = mesh.faces
     r = Renderer(RENDER_SIZE, RENDER_SIZE)
     out: list[list[NDArray[np.uint8]]] = []
     try:
-        uv = np.stack([model.uv[:, 0], 1.0 - model.uv[:, 1]], 1)
-        mesh = r.upload_mesh(positions[0], model.faces, uv=uv, texture=model.texture)
+        uv = np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], 1)
+        gpu = r.upload_mesh(positions[0], faces, uv=uv, texture=mesh.texture)
         cams = [_camera(model, y) for y in yaws]
         for pos in positions:
-            r.update_vertices(mesh, pos, vertex_normals(pos, model.faces))
+            r.update_vertices(gpu, pos, vertex_normals(pos, faces))
             row = []
             for K, T in cams:
-                res = r.draw(mesh, K, T_cam_from_mesh=T, lighting=Lighting(), outputs=("color",),
+                res = r.draw(gpu, K, T_cam_from_mesh=T, lighting=Lighting(), outputs=("color",),
                              background=(255, 255, 255))
                 assert res.color is not None
                 row.append(res.color)
             out.append(row)
-        r.free_mesh(mesh)
+        r.free_mesh(gpu)
     finally:
         r.release()
     return out
@@ -125,9 +129,11 @@ def _png(path: Path, rgb: NDArray[np.uint8]) -> None:
 @dataclass
 class Simulation:
     """The physics on its simulation mesh and the embeddings that carry its motion to the render mesh
-    (the input's full-resolution vertices) and to the input landmarks (``face.landmark_names`` order)."""
+    (the input's full-resolution mesh cut along the lip line, with the mouth bag: ``mesh``) and to the
+    input landmarks (``face.landmark_names`` order)."""
 
     face: Face
+    mesh: RenderMesh
     render: Embedding
     landmarks: Embedding
     landmark_snap_mm: float      # largest landmark move when snapped to the simulation surface
@@ -136,7 +142,8 @@ class Simulation:
     bind_s: float
 
     def render_positions(self, x: F64) -> F64:
-        """Render vertices (N_in, 3) mm for node positions ``x`` (all nodes, or the epidermis (nv, 3))."""
+        """Render vertices (len(mesh.vertices), 3) mm for node positions ``x`` (all nodes, or the
+        epidermis (nv, 3)); the first ``mesh.n_input`` are the input's vertices."""
         return deform(self.render, x[: self.face.skin.nv], self.face.skin.surface_faces)
 
     def landmark_positions(self, x: F64) -> F64:
@@ -146,8 +153,9 @@ class Simulation:
 
 def prepare_simulation(model: FaceModel, sim_elements: int | None = SIM_ELEMENTS,
                        config: FaceConfig | None = None) -> Simulation:
-    """Decimate the model to the simulation mesh, snap the landmarks to it, build the face and bind
-    the full-resolution vertices and the landmarks to its epidermis."""
+    """Decimate the model to the simulation mesh, snap the landmarks to it, build the face, cut the
+    full-resolution mesh along the same lip line and add the mouth bag (pipeline.anim.mouth), and bind
+    its vertices (each to its own lip) and the landmarks to the epidermis."""
     t0 = time.perf_counter()
     sim_v, sim_f = simulation_mesh(model.vertices, model.faces, sim_elements)
     t1 = time.perf_counter()
@@ -157,19 +165,23 @@ def prepare_simulation(model: FaceModel, sim_elements: int | None = SIM_ELEMENTS
     face = build_face(sim_v, sim_f, dict(zip(names, snapped, strict=True)), config)
     t2 = time.perf_counter()
     epi, sf = face.skin.rest[: face.skin.nv], face.skin.surface_faces
-    render = bind(model.vertices, epi, sf, point_side=face.point_sides(model.vertices), face_side=face.slit_side)
+    mesh = build_render_mesh(model.vertices, model.faces, model.uv, model.texture,
+                             face.frame.to_local(model.vertices), face.frame.to_local(epi[face.lip_cut.chain]),
+                             -face.frame.z, LIP_BAND_MM)
+    render = bind(mesh.vertices, epi, sf, point_side=mesh.side, face_side=face.slit_side)
     lm_in = np.array([model.landmarks[k] for k in face.landmark_names]).reshape(-1, 3)
     lm = bind(lm_in, epi, sf, point_side=face.point_sides(lm_in), face_side=face.slit_side)
     snap = float(np.linalg.norm(snapped - pts, axis=1).max()) if len(pts) else 0.0
-    return Simulation(face, render, lm, snap, t1 - t0, t2 - t1, time.perf_counter() - t2)
+    return Simulation(face, mesh, render, lm, snap, t1 - t0, t2 - t1, time.perf_counter() - t2)
 
 
-def _embedding_report(emb: Embedding, seconds: float) -> dict[str, float]:
-    """How far the render vertices sit from the simulation surface (mm) and the binding time (s)."""
-    off = np.abs(emb.offset)
+def _embedding_report(emb: Embedding, n_surface: int, seconds: float) -> dict[str, float]:
+    """How far the first ``n_surface`` render vertices (the textured surface; the mouth bag after them
+    is set back into the mouth on purpose) sit from the simulation surface (mm), and the binding time (s)."""
+    off = np.abs(emb.offset[:n_surface])
     return {"max_offset_mm": round(float(off.max()), 3) if len(off) else 0.0,
             "rms_offset_mm": round(float(np.sqrt(np.mean(off**2))), 3) if len(off) else 0.0,
-            "max_residual_mm": round(float(np.abs(emb.residual).max()), 6) if len(off) else 0.0,
+            "max_residual_mm": round(float(np.abs(emb.residual[:n_surface]).max()), 6) if len(off) else 0.0,
             "bind_s": round(seconds, 3)}
 
 
@@ -199,7 +211,7 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sim = prepare_simulation(model, sim_elements, config)
-    face, sf = sim.face, sim.face.skin.surface_faces
+    face, sf, mesh = sim.face, sim.face.skin.surface_faces, sim.mesh
     summary: dict[str, Any] = {"model": str(model_dir), "vertices": int(face.skin.nv),
                                "tissue_elements": int(len(sf)),
                                "nodes": int(face.n), "springs": int(len(face.skin.springs)),
@@ -207,9 +219,13 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
                                                    "vertices": int(face.skin.nv),
                                                    "decimate_s": round(sim.decimate_s, 3),
                                                    "landmark_snap_max_mm": round(sim.landmark_snap_mm, 3)},
-                               "render_mesh": {"vertices": int(len(model.vertices)),
-                                               "triangles": int(len(model.faces))},
-                               "embedding": _embedding_report(sim.render, sim.bind_s),
+                               "render_mesh": {"vertices": int(len(mesh.vertices)),
+                                               "triangles": int(len(mesh.faces)),
+                                               "input_vertices": int(mesh.n_input),
+                                               "input_triangles": int(len(model.faces)),
+                                               "lip_cut_copies": int(len(mesh.seam)),
+                                               "mouth_bag_triangles": int(mesh.bag_faces.sum())},
+                               "embedding": _embedding_report(sim.render, mesh.n_surface, sim.bind_s),
                                "skull_fit": face.skull.params(), "build_s": round(sim.build_s, 3),
                                "expressions": {}}
     targets: dict[str, F64] = {}
@@ -230,7 +246,7 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
             "aus": {f"AU{k}": v for k, v in BASIC_EXPRESSIONS[name].items()}, "steps": res.steps,
             "at_equilibrium": res.at_equilibrium, "max_displacement_mm": round(res.max_displacement_mm, 2),
             "max_render_displacement_mm": round(float(
-                np.linalg.norm(targets[name] - model.vertices, axis=1).max()), 2),
+                np.linalg.norm(targets[name] - mesh.vertices, axis=1).max()), 2),
             "inverted_elements": res.inverted, "inverted_border_elements": res.inverted_border,
             "kinetic_energy_uJ": res.info.kinetic_energy_uJ, "residual_mN": round(res.info.residual_mN, 1),
             "seconds": round(time.perf_counter() - t_expr, 2),
@@ -242,18 +258,17 @@ def animate_model(model_dir: Path | str, out_dir: Path | str, expressions: Seque
         tl = (times[sel], [sim.render_positions(f) for f in frames[sel]])
         summary["timeline"] = {"file": str(timeline), "frames": len(frames), "duration_s": float(times[-1]),
                                "final_kinetic_energy_uJ": infos[-1].kinetic_energy_uJ}
-    write_atomic(out / "face_animated.glb", build_glb(model.vertices, model.faces, model.uv, model.texture,
+    write_atomic(out / "face_animated.glb", build_glb(mesh.vertices, mesh.faces, mesh.uv, mesh.texture,
                                                       targets, tl))
     files = ["face_animated.glb"]
     if render:
-        neutral = model.vertices
-        shots = render_views(model, [neutral, *targets.values()], (0.0, 60.0))
+        shots = render_views(model, mesh, [mesh.vertices, *targets.values()], (0.0, 60.0))
         for name, row in zip(["neutral", *targets], shots, strict=True):
             _png(out / f"expression_{name}.png", np.concatenate(row, axis=1))
             files.append(f"expression_{name}.png")
-        seq = tl[1] if tl is not None else [model.vertices] + [sim.render_positions(f) for f in first_traj]
+        seq = tl[1] if tl is not None else [mesh.vertices] + [sim.render_positions(f) for f in first_traj]
         if seq:
-            frames_rgb = [row[0] for row in render_views(model, seq, (30.0,))]
+            frames_rgb = [row[0] for row in render_views(model, mesh, seq, (30.0,))]
             write_atomic(out / "dynamics.png", encode_apng(frames_rgb, 30.0))
             files.append("dynamics.png")
     summary["files"] = files

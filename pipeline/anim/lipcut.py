@@ -97,13 +97,24 @@ def lip_chain(local: F64, faces: I64, right: F64, stomion: F64, left: F64,
 
     local (nv, 3): vertices in the face-local frame, mm; faces (M, 3); right, stomion, left (3,):
     mouth corners and stomion (midpoint of the lip landmarks) in that frame; border (nv,): vertices on
-    the open mesh border, which the chain avoids. The chain is the cheapest path between the mesh
-    vertices nearest the corners, each edge costing its length × (1 + (d / GUIDE_MM)²), d the distance
-    of its midpoint from the guide line corner–stomion–corner in the face plane: it follows the lip
-    line and, being one shortest path, is mirror symmetric on a mirror-symmetric mesh."""
+    the open mesh border, which the chain avoids. The chain follows the guide line
+    corner–stomion–corner (:func:`guided_chain`)."""
+    guide = np.array([right[:2], stomion[:2], left[:2]])
+    return guided_chain(local, faces, guide, right, left, border)
+
+
+def guided_chain(local: F64, faces: I64, guide: F64, right: F64, left: F64,
+                 border: NDArray[np.bool_]) -> I64:
+    """The chain of mesh edges (vertex indices, right end first) along a guide polyline.
+
+    local (nv, 3) face-local mm; faces (M, 3); guide (K, 2): polyline in the face plane (local x, y);
+    right, left (3,): the ends in the face-local frame; border (nv,): vertices the chain avoids. The
+    chain is the cheapest path between the non-border vertices nearest the ends, each edge costing its
+    length × (1 + (d / GUIDE_MM)²), d the distance of its midpoint from the guide in the face plane:
+    it follows the guide and, being one shortest path, is mirror symmetric on a mirror-symmetric mesh
+    and guide."""
     e = _edges(faces)
     e = e[~border[e].any(1)]
-    guide = np.array([right[:2], stomion[:2], left[:2]])
     length = np.linalg.norm(local[e[:, 1]] - local[e[:, 0]], axis=1)
     d = _distance_to_polyline(0.5 * (local[e[:, 0], :2] + local[e[:, 1], :2]), guide)
     cost = length * (1.0 + (d / GUIDE_MM) ** 2)

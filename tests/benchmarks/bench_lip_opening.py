@@ -1,8 +1,16 @@
 """How the topological lip cut opens the mouth: per real reconstruction (simulated session → pipeline.recon,
 default simulation size) the lip chain, AU26 (jaw drop) run to equilibrium, how far the lips part
 (upper_lip_mid − lower_lip_mid along the face y axis, mm), the widest gap between the two copies of a
-slit vertex, and the render-mesh triangles that straddle the slit (the render mesh is not cut) with
-their longest edge at rest and open. Also AU26 on the small test face. Prints JSON.
+slit vertex. Render mesh, before and after its own cut (pipeline.anim.mouth): ``uncut`` binds the
+model's mesh by the side rule alone (what ``station animate`` did before), giving the triangles that
+straddle the slit and their longest edge at rest and open; ``cut`` is the mesh ``station animate``
+now writes: triangles with vertices on both lips (must be 0; the mouth bag, which is meant to span
+the opening, is left out), triangles bound to simulation triangles of both lips away from the
+corners, the median and largest longest-edge ratio of the triangles near the mouth (within
+NEAR_MOUTH_MM of the lip line) at AU26 against rest, the widest gap of the cut's render copies, and
+how much the neutral front render changes through the cut and the bag (max and mean |ΔRGB|, pixels
+changed by more than 8 levels). Also
+AU26 on the small test face. Prints JSON.
 
     python tests/benchmarks/bench_lip_opening.py [--seeds 1,2,3]
 """
@@ -21,15 +29,19 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.anim.animate import prepare_simulation  # noqa: E402
+from pipeline.anim.animate import Simulation, prepare_simulation, render_views  # noqa: E402
+from pipeline.anim.embed import bind, deform  # noqa: E402
 from pipeline.anim.face import Face, build_face  # noqa: E402
 from pipeline.anim.facs import controls_from_aus  # noqa: E402
+from pipeline.anim.mouth import RenderMesh  # noqa: E402
 from pipeline.anim.simulate import RunResult, run_to_equilibrium  # noqa: E402
-from pipeline.face_model import load_face_model  # noqa: E402
+from pipeline.face_model import FaceModel, load_face_model  # noqa: E402
 from pipeline.recon.run import reconstruct  # noqa: E402
 from pipeline.session_format import read_session  # noqa: E402
 from simulator.sessions import write_simulated_session  # noqa: E402
 from tests.test_anim_fixtures import small_face  # noqa: E402
+
+NEAR_MOUTH_MM = 5.0      # "near the mouth": within this of the lip line, from this far beyond each corner
 
 
 def _au26(face: Face, landmarks: Callable[[np.ndarray], np.ndarray]
@@ -54,6 +66,62 @@ def _longest_edge(p: np.ndarray, f: np.ndarray) -> np.ndarray:
     return out
 
 
+def _near_mouth(face: Face, chain: np.ndarray, p: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(M,) triangles f near the mouth at rest positions p (chain: the render cut's positions)."""
+    ch = face.frame.to_local(chain)
+    c = face.frame.to_local(p[f].mean(1))
+    dy = c[:, 1] - np.interp(c[:, 0], ch[:, 0], ch[:, 1])
+    out: np.ndarray = ((c[:, 0] > ch[0, 0] - NEAR_MOUTH_MM) & (c[:, 0] < ch[-1, 0] + NEAR_MOUTH_MM)
+                       & (np.abs(dy) < NEAR_MOUTH_MM))
+    return out
+
+
+def _render_figures(model: FaceModel, sim: Simulation, x: np.ndarray) -> dict[str, object]:
+    """Render-mesh figures at AU26 node positions x, uncut and cut (module docstring)."""
+    face, mesh = sim.face, sim.mesh
+    nv, sf = face.skin.nv, face.skin.surface_faces
+    epi = face.skin.rest[:nv]
+    sides = face.point_sides(model.vertices)[model.faces]
+    straddle = (sides.max(1) > 0) & (sides.min(1) < 0)
+    uncut = bind(model.vertices, epi, sf, point_side=face.point_sides(model.vertices), face_side=face.slit_side)
+    moved0 = deform(uncut, x[:nv], sf)
+    near0 = _near_mouth(face, mesh.chain, model.vertices, model.faces)
+    r0 = _longest_edge(moved0, model.faces[near0]) / _longest_edge(model.vertices, model.faces[near0])
+
+    opened = sim.render_positions(x)
+    lip = mesh.faces[~mesh.bag_faces]
+    side = mesh.side[lip]
+    bound = face.slit_side[sim.render.tri][lip]
+    both = (bound.max(1) > 0) & (bound.min(1) < 0)
+    near = _near_mouth(face, mesh.chain, mesh.vertices, lip)
+    e_rest, e_open = _longest_edge(mesh.vertices, lip[near]), _longest_edge(opened, lip[near])
+    gap = np.linalg.norm(opened[mesh.seam[:, 0]] - opened[mesh.seam[:, 1]], axis=1)
+    plain = RenderMesh(model.vertices, model.faces, model.uv, model.texture, np.zeros(len(model.vertices), np.int8),
+                       len(model.vertices), np.zeros((0, 2), np.int64), np.zeros(len(model.faces), bool), mesh.chain)
+    before = render_views(model, plain, [model.vertices], (0.0,))[0][0].astype(int)
+    after = render_views(model, mesh, [mesh.vertices], (0.0,))[0][0].astype(int)
+    diff = np.abs(after - before)
+    return {
+        "uncut": {"render_triangles_straddling": int(straddle.sum()), "render_triangles": len(model.faces),
+                  "straddling_longest_edge_median_mm": {
+                      "rest": round(float(np.median(_longest_edge(model.vertices, model.faces[straddle]))), 2),
+                      "au26": round(float(np.median(_longest_edge(moved0, model.faces[straddle]))), 2)},
+                  "near_mouth_longest_edge_max_ratio": round(float(r0.max()), 2)},
+        "cut": {"render_triangles_across_slit": int(((side.max(1) > 0) & (side.min(1) < 0)).sum()),
+                "render_triangles_bound_to_both_lips": int(both[(side != 0).all(1)].sum()),
+                "render_triangles_bound_to_both_lips_at_corners": int(both[(side == 0).any(1)].sum()),
+                "render_vertices": len(mesh.vertices), "render_triangles": len(mesh.faces),
+                "lip_cut_copies": len(mesh.seam), "mouth_bag_triangles": int(mesh.bag_faces.sum()),
+                "near_mouth_triangles": int(near.sum()),
+                "near_mouth_longest_edge_median_mm": {"rest": round(float(np.median(e_rest)), 2),
+                                                      "au26": round(float(np.median(e_open)), 2)},
+                "near_mouth_longest_edge_max_ratio": round(float((e_open / e_rest).max()), 2),
+                "render_slit_gap_max_mm": round(float(gap.max()), 2),
+                "neutral_front_render_abs_diff": {"max": int(diff.max()), "mean": round(float(diff.mean()), 4),
+                                                  "pixels_over_8": int((diff.max(2) > 8).sum()),
+                                                  "pixels": int(diff.shape[0] * diff.shape[1])}}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default="1,2,3")
@@ -70,17 +138,11 @@ def main() -> None:
             face = sim.face
             build_s = time.perf_counter() - t0
             res, row = _au26(face, sim.landmark_positions)
-            sides = face.point_sides(model.vertices)[model.faces]
-            straddle = (sides.max(1) > 0) & (sides.min(1) < 0)
-            opened = sim.render_positions(res.x)
             out[f"seed_{seed}"] = {
                 "triangles": len(face.skin.surface_faces), "chain_vertices": len(face.lip_cut.chain),
                 "slit_copies": face.skin.nv - face.lip_cut.n_uncut,
                 "build_and_bind_s": round(build_s, 2), "au26": row,
-                "render_triangles_straddling": int(straddle.sum()), "render_triangles": len(model.faces),
-                "straddling_longest_edge_median_mm": {
-                    "rest": round(float(np.median(_longest_edge(model.vertices, model.faces[straddle]))), 2),
-                    "au26": round(float(np.median(_longest_edge(opened, model.faces[straddle]))), 2)}}
+                "render_mesh": _render_figures(model, sim, res.x)}
             print(json.dumps({f"seed_{seed}": out[f"seed_{seed}"]}), file=sys.stderr, flush=True)
     v, f, lm, _ = small_face(False, 1500)
     face = build_face(v, f, lm)
