@@ -1,7 +1,9 @@
 """The ``station`` console command.
 
 Each sub-command lives in its own module under ``station/`` and exposes
-``register(subparsers)``, which adds its parser and sets ``func(args) -> int``.
+``configure(parser)``, which adds its arguments and sets ``func(args) -> int``. Only the module of
+the command being run is imported (its imports reach NumPy, SciPy, OpenCV and the GL stack, about a
+second), so ``station --help`` and each command start without the others' cost.
 """
 
 from __future__ import annotations
@@ -16,35 +18,41 @@ from pipeline.errors import PipelineError
 from station import __version__
 from station.errors import StationError
 
-# Sub-command modules, in the order `station --help` lists them.
-COMMANDS: tuple[str, ...] = (
-    "station.cmd_doctor",
-    "station.cmd_session",
-    "station.cmd_capture",
-    "station.cmd_calibrate",
-    "station.cmd_landmarks",
-    "station.cmd_reprocess",
-    "station.cmd_simulate",
-    "station.cmd_demo",
-    "station.cmd_animate",
-)
+# Sub-commands in the order `station --help` lists them: (module, one-line help).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "doctor": ("station.cmd_doctor", "check this machine for capture, rendering and storage"),
+    "session": ("station.cmd_session", "inspect stored sessions"),
+    "capture": ("station.cmd_capture", "run a guided capture session (three views by default)"),
+    "calibrate": ("station.cmd_calibrate",
+                  "find the turntable axis (sphere) and check the projection (checkerboard)"),
+    "landmarks": ("station.cmd_landmarks", "landmark templates, operator landmark files, automatic proposals"),
+    "reprocess": ("station.cmd_reprocess", "reconstruct the textured face model of a stored session"),
+    "simulate": ("station.cmd_simulate", "run the simulated scanner and turntable, or write a frame gallery"),
+    "demo": ("station.cmd_demo", "simulated capture → reconstruction → animated face, all in one folder"),
+    "animate": ("station.cmd_animate", "animate a reconstructed face: expressions or a timeline"),
+}
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every sub-command listed; ``command``'s own arguments added (None: none)."""
     parser = argparse.ArgumentParser(prog="station",
                                      description="Face-scanning station: capture, reconstruct, animate.")
     parser.add_argument("--version", action="version", version=f"station {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
-        importlib.import_module(name).register(sub)
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_)
+        if name == command:
+            importlib.import_module(module).configure(p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # the only top-level options are --help and --version, so the first other word names the command
+    parser = build_parser(next((a for a in argv if not a.startswith("-")), None))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
 
 from pipeline.anim.animate import SIM_ELEMENTS, animate_model
 from pipeline.anim.facs import ALL_BASIC, BASIC_EXPRESSIONS
@@ -42,9 +41,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any) -> None:
-    p = subparsers.add_parser("animate", help="animate a reconstructed face: expressions or a timeline",
-                              description=__doc__)
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__
     p.add_argument("model", metavar="MODEL", help="reconstruction output folder")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--expression", choices=[*BASIC_EXPRESSIONS, "all"], help="basic expression, or all six")

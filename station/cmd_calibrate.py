@@ -275,11 +275,10 @@ def _cmd(args: argparse.Namespace) -> int:
         turntable.close()
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("calibrate", help="find the turntable axis (sphere) and check the projection (checkerboard)",
-                       description="Scan the calibration sphere at several table angles, fit the turntable "
-                                   "axis, check the projection on the checkerboard, and write a versioned "
-                                   "calibration file. Exit code 3 means a residual is out of limits.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Scan the calibration sphere at several table angles, fit the turntable "
+                     "axis, check the projection on the checkerboard, and write a versioned "
+                     "calibration file. Exit code 3 means a residual is out of limits.")
     p.add_argument("--out", metavar="CALIB.json", required=True, help="calibration file to write")
     p.add_argument("--config", metavar="FILE", help="station configuration (devices, scan settings)")
     p.add_argument("--simulate", action="store_true", help="use the simulated scanner, turntable and targets")

@@ -96,11 +96,10 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0 if result.complete else EXIT_INCOMPLETE
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("capture", help="run a guided capture session (three views by default)",
-                       description="Guided capture: preflight, one scan per planned view with quality gates "
-                                   "and retakes; every accepted view is saved at once. Exit code 3 means the "
-                                   "session is incomplete (resume it with --resume).")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Guided capture: preflight, one scan per planned view with quality gates "
+                     "and retakes; every accepted view is saved at once. Exit code 3 means the "
+                     "session is incomplete (resume it with --resume).")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--out", metavar="DIR", help="new session folder")
     where.add_argument("--resume", metavar="DIR", help="continue an interrupted session; takes only missing views")

@@ -100,8 +100,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("demo", help="simulated capture → reconstruction → animated face, all in one folder")
+def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", metavar="DIR", help="output folder (default demo-out)")
     p.add_argument("--seed", type=int, default=0, help="virtual subject (default 0)")
     p.add_argument("--time-scale", type=float, default=1.0,

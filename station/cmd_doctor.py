@@ -110,8 +110,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if all(c.ok for c in checks) else 1
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("doctor", help="check this machine for capture, rendering and storage")
+def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sessions", default="~/facescan-sessions", help="where sessions are stored (for the disk check)")
     p.add_argument("--json", action="store_true", help="print the checks as JSON")
     p.set_defaults(func=run)

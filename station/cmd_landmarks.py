@@ -150,11 +150,10 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("landmarks", help="landmark templates, operator landmark files, automatic proposals",
-                       description="Without options: write one template per accepted view (pre-filled by "
-                                   "the proposer). --accept reads the corrected files and stores them as "
-                                   "operator landmarks; --propose stores the proposals directly.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Without options: write one template per accepted view (pre-filled by "
+                     "the proposer). --accept reads the corrected files and stores them as "
+                     "operator landmarks; --propose stores the proposals directly.")
     p.add_argument("session", metavar="DIR", help="session folder")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--accept", metavar="FILE_OR_DIR", help="store landmark files (pixel coordinates)")

@@ -34,8 +34,7 @@ def run_reprocess(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("reprocess", help="reconstruct the textured face model of a stored session")
+def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("session_dir", metavar="SESSION_DIR", help="session folder (holds session.json)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; outputs replaced)")
     p.add_argument("--config", metavar="FILE", help="JSON file of per-stage parameters (docs/reconstruction.md)")

@@ -49,8 +49,7 @@ def run_validate(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("session", help="inspect stored sessions")
+def configure(p: argparse.ArgumentParser) -> None:
     ssub = p.add_subparsers(dest="session_command", metavar="SUBCOMMAND", required=True)
     v = ssub.add_parser("validate", help="check a session folder against the session format")
     v.add_argument("dir", metavar="DIR", help="session folder (holds session.json)")

@@ -45,8 +45,7 @@ def run(args: argparse.Namespace) -> int:
     return _preview(args) if args.preview else _serve(args)
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("simulate", help="run the simulated scanner and turntable, or write a frame gallery")
+def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="virtual subject (default 0)")
     p.add_argument("--host", default="127.0.0.1", help="address the scanner listens on")
     p.add_argument("--port", type=int, default=5025, help="scanner TCP port (SCPI convention 5025; 0 = any)")
