@@ -10,7 +10,8 @@ corners, the median and largest longest-edge ratio of the triangles near the mou
 NEAR_MOUTH_MM of the lip line) at AU26 against rest, the widest gap of the cut's render copies, and
 how much the neutral front render changes through the cut and the bag (max and mean |ΔRGB|, pixels
 changed by more than 8 levels). Also
-AU26 on the small test face. Prints JSON.
+AU26 on the small test face. A seed whose model cannot be animated gets its error message instead.
+Prints JSON.
 
     python tests/benchmarks/bench_lip_opening.py [--seeds 1,2,3]
 """
@@ -31,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from pipeline.anim.animate import Simulation, prepare_simulation, render_views  # noqa: E402
 from pipeline.anim.embed import bind, deform  # noqa: E402
+from pipeline.anim.errors import AnimationError  # noqa: E402
 from pipeline.anim.face import Face, build_face  # noqa: E402
 from pipeline.anim.facs import controls_from_aus  # noqa: E402
 from pipeline.anim.mouth import RenderMesh  # noqa: E402
@@ -134,7 +136,12 @@ def main() -> None:
             reconstruct(read_session(root / "session"), root / "model")
             model = load_face_model(root / "model")
             t0 = time.perf_counter()
-            sim = prepare_simulation(model)
+            try:
+                sim = prepare_simulation(model)
+            except AnimationError as exc:         # reported per seed, so one bad model does not hide the rest
+                out[f"seed_{seed}"] = {"error": str(exc)}
+                print(json.dumps({f"seed_{seed}": out[f"seed_{seed}"]}), file=sys.stderr, flush=True)
+                continue
             face = sim.face
             build_s = time.perf_counter() - t0
             res, row = _au26(face, sim.landmark_positions)
