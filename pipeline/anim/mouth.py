@@ -130,10 +130,10 @@ def cut_render_mesh(vertices: F64, faces: I64, local: F64, slit: F64, band_mm: f
     wcopy = np.full(nw, -1, dtype=np.int64)
     wcopy[chain[1:-1]] = np.arange(nw, nw + len(chain) - 2)
     side = np.r_[wside[weld], wside[wcopy[weld[src]]]].astype(np.int8)
-    return out, src, np.stack([src, copy_of[src]], 1), side, weld_chain_to_split(chain, weld)
+    return out, src, np.stack([src, copy_of[src]], 1), side, _first_split(chain, weld)
 
 
-def weld_chain_to_split(chain: I64, weld: I64) -> I64:
+def _first_split(chain: I64, weld: I64) -> I64:
     """For each welded chain vertex, the first split vertex that welds to it."""
     first = np.full(int(weld.max()) + 1, len(weld), dtype=np.int64)
     np.minimum.at(first, weld, np.arange(len(weld)))
