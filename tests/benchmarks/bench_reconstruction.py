@@ -1,5 +1,6 @@
 """Reconstruction benchmark: accuracy figures, time per stage, wall time and peak memory over several
-simulated subjects. Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
+simulated subjects (wall time of `reconstruct` in this process, `wall_s`, and of the whole
+`station reprocess` command run as a child process, `command_wall_s`, with its peak memory). Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
 
 Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
 clicks; and two with head motion between views (σ 2 mm, 1.5° per view) for the landmark figures:
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -357,6 +359,14 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     wall = time.perf_counter() - t0
     fig = accuracy(res, truth, root)
     fig["wall_s"] = wall
+    # what the operator waits for: the command from start to exit (interpreter, imports, session
+    # check, every stage, all outputs)
+    t0 = time.perf_counter()
+    cmd = subprocess.run([sys.executable, "-m", "station", "reprocess", str(root), "--out", str(work / f"cmd{seed}"),
+                          "--no-cache"], capture_output=True, text=True)
+    fig["command_wall_s"] = time.perf_counter() - t0
+    if cmd.returncode != 0:
+        raise SystemExit(f"station reprocess failed on subject {seed}: {cmd.stderr.strip()}")
     fig["times_s"] = res.report["times_s"]
     fig["landmarks_1px_clicks"] = landmark_errors(res, truth)
     # the lifting's own error: exact clicks
@@ -712,7 +722,9 @@ def main() -> None:
         "landmark_error_exact_median_mm_max": worst(["landmarks_exact_clicks", "median_mm"]),
         "landmark_error_exact_max_mm": worst(["landmarks_exact_clicks", "max_mm"]),
         "wall_s_max": worst(["wall_s"]),
+        "command_wall_s_max": worst(["command_wall_s"]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "command_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
     }
     json.dump(out, sys.stdout, indent=1)
     print()
