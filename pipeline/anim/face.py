@@ -148,7 +148,8 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wf = weld[np.asarray(faces, dtype=np.int64)]
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
     # a fold of the surface itself would leave tissue no inner layer can make valid (and unguarded)
-    wv = unfold_surface(wv, wf)
+    wv, wf, kept = unfold_surface(wv, wf)
+    weld = kept[weld]
     edges_w, border_e = unique_edges(wf)
     n_w = smooth_normals(vertex_normals(wv, wf)[0], edges_w)
     table = interpolate_depth(wv, pts, deps)
@@ -173,7 +174,8 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
 
     skin = build_skin(cut.vertices, cut.faces, depth_fn, cfg.skin, merge=False)
     shrink = shrink * skull.fit_under(skin.rest)        # no rest node inside the bone
-    skin.weld = weld                                    # input vertex -> vertex (the upper copy on the slit)
+    # input vertex -> vertex (the upper copy on the slit; one the unfolding re-meshed away: the nearest)
+    skin.weld = weld
     nv = skin.nv
     # the slit is a cut, not the mesh border: its vertices (corners included) move freely
     slit_v = cut.is_copy.copy()

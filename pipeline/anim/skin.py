@@ -43,7 +43,10 @@ SOLVE_RINGS = 2             # vertex rings around the poor triangles the joint r
 SOLVE_ROUNDS = 3            # ... in the first of these local-pass + joint-repair rounds, one ring more each round
 SOLVE_ITERATIONS = 60       # its damped Gauss-Newton iterations
 SOLVE_REGULARISATION = 1e-3  # its weight on the move from the start, 1/mm²
-UNFOLD_PASSES = 10          # smoothing passes that open folds of the surface itself (unfold_surface)
+UNFOLD_PASSES = 20          # smoothing or re-meshing passes that open folds of the surface itself (unfold_surface) ...
+UNFOLD_STALL = 2            # ... where this many passes in a row leave no fewer folded triangles ...
+UNFOLD_RINGS = 2            # ... the smoothed region grows by a vertex ring, up to this many ...
+UNFOLD_REMESHES = 2         # ... and at most this many local re-meshes where smoothing cannot help
 FOLD_REACH_MM = 3.0         # tissue this near a fold of the epidermis itself counts as on it (surface_folds)
 VISIBLE_SOFTNESS = 0.01     # dot-product scale of the soft worst normal (_visible_directions)
 
@@ -386,30 +389,129 @@ def surface_folds(v: F64, f: I64, reach_mm: float = FOLD_REACH_MM) -> NDArray[np
     return out
 
 
-def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> F64:
-    """The surface with its folds (:func:`surface_folds` at reach 0: a decimated flap at a nostril rim,
-    where no inner layer can make the tissue valid) smoothed out: each pass moves the folded
-    triangles' vertices, the open border's excepted, halfway to their neighbours' mean (uniform
-    weights, so a mirror-symmetric mesh stays symmetric). v (nv, 3) mm, f (M, 3); returns the new
-    vertices (nv, 3) mm. Raises AnimationError when folds remain after ``passes``."""
+def _defective(f: I64) -> NDArray[np.bool_]:
+    """Triangles (M,) on an edge that more than two triangles share or two run the same way: there the
+    mesh is no oriented surface (a hole fan whose rim passes a vertex twice), so no vertex positions
+    can open a fold."""
+    de = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    _, di, dc = np.unique(de, axis=0, return_inverse=True, return_counts=True)
+    _, ui, uc = np.unique(np.sort(de, axis=1), axis=0, return_inverse=True, return_counts=True)
+    bad = (dc[di.ravel()] > 1) | (uc[ui.ravel()] > 2)
+    out: NDArray[np.bool_] = np.asarray(bad.reshape(3, -1).any(0))
+    return out
+
+
+def _hole_loops(keep: I64, removed: I64) -> list[list[int]] | None:
+    """The rims of the holes left where triangles ``removed`` (R, 3) are taken from the mesh ``keep``
+    (K, 3), as simple vertex loops in the order a filling triangle must run them (a rim passing a
+    vertex twice is split there). None when a rim does not close (the hole reaches a defect)."""
+    he = np.concatenate([keep[:, [0, 1]], keep[:, [1, 2]], keep[:, [2, 0]]])
+    kept = {(int(a), int(b)) for a, b in he}
+    gone = {(int(min(a, b)), int(max(a, b))) for a, b in
+            np.concatenate([removed[:, [0, 1]], removed[:, [1, 2]], removed[:, [2, 0]]])}
+    nxt: dict[int, list[int]] = {}
+    for a, b in sorted(kept):
+        if (b, a) not in kept and (min(a, b), max(a, b)) in gone:
+            nxt.setdefault(b, []).append(a)
+    loops: list[list[int]] = []
+    for s in sorted(nxt):
+        path = [s]
+        while nxt[s] or len(path) > 1:
+            out = nxt.get(path[-1])
+            if not out:
+                return None
+            q = out.pop(0)
+            if q in path:
+                i = path.index(q)
+                loops.append(path[i:])
+                path = path[:i + 1]
+            else:
+                path.append(q)
+    return loops if all(len(lp) >= 3 for lp in loops) else None
+
+
+def _refill(v: F64, f: I64, patch: NDArray[np.bool_]) -> tuple[F64, I64, I64] | None:
+    """Local re-mesh: the triangles ``patch`` (M,) (but those on the open border, which stays as it
+    is) removed and every hole they leave closed again, a three-vertex rim by one triangle, a longer
+    one by a fan from a new vertex at its centroid. Returns the vertices (mm; those no triangle uses
+    any more dropped, the new ones last), faces and each input vertex's new index (-1: dropped), or
+    None when a hole does not close."""
     edges, border_e = unique_edges(f)
-    border = np.zeros(len(v), dtype=bool)
-    border[edges[border_e].ravel()] = True
-    W = _adjacency(edges, len(v))
-    deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
-    x = np.array(v, dtype=np.float64)
+    on_border = {(int(a), int(b)) for a, b in edges[border_e]}
+    sorted_e = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 1), axis=2)
+    at_border = np.array([any((int(a), int(b)) in on_border for a, b in tri) for tri in sorted_e], dtype=bool)
+    patch = patch & ~at_border
+    loops = _hole_loops(f[~patch], f[patch])
+    if loops is None or not patch.any():
+        return None
+    x, new = [np.asarray(v, dtype=np.float64)], [f[~patch]]
+    n = len(v)
+    for lp in loops:
+        if len(lp) == 3:
+            new.append(np.array([lp], dtype=np.int64))
+            continue
+        x.append(v[lp].mean(0)[None])
+        new.append(np.array([[a, b, n] for a, b in zip(lp, lp[1:] + lp[:1], strict=True)], dtype=np.int64))
+        n += 1
+    faces = np.concatenate(new)
+    used = np.zeros(n, dtype=bool)
+    used[faces] = True
+    index = np.where(used, np.cumsum(used) - 1, -1)
+    return np.concatenate(x)[used], index[faces], index[:len(v)]
+
+
+def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I64, I64]:
+    """The surface with its folds (:func:`surface_folds` at reach 0: a decimated flap at a nostril rim,
+    a hole fan of the scan turned back on itself, where no inner layer can make the tissue valid)
+    opened. Each pass moves the vertices of the folded triangles, grown by ``rings`` vertex rings, the
+    open border's excepted, halfway to their neighbours' mean (uniform weights, so a mirror-symmetric
+    mesh stays symmetric); UNFOLD_STALL passes in a row that leave no fewer folded triangles grow
+    ``rings`` by one, up to UNFOLD_RINGS. Where smoothing cannot help, the folded triangles are
+    re-meshed (:func:`_refill`, at most UNFOLD_REMESHES times): at once where they touch an edge that
+    is no oriented surface (:func:`_defective`), else when smoothing at UNFOLD_RINGS rings stalls.
+
+    v (nv, 3) mm, f (M, 3). Returns the vertices (n, 3) mm, faces (M', 3) and, per input vertex, its
+    output vertex (a vertex the re-mesh removed: the nearest kept one). Raises AnimationError when
+    folds remain after ``passes``."""
+    x, faces = np.array(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
+    index = np.arange(len(x))
+    rings, remeshed, best, still = 0, 0, len(faces) + 1, 0
+    folded = surface_folds(x, faces, 0.0)
     for _ in range(passes):
-        folded = surface_folds(x, f, 0.0)
         if not folded.any():
-            return x
-        verts = np.unique(f[folded])
-        verts = verts[~border[verts]]
-        x[verts] = 0.5 * x[verts] + 0.5 * ((W @ x) / deg[:, None])[verts]
-    if (folded := surface_folds(x, f, 0.0)).any():
+            break
+        count = int(folded.sum())
+        still = still + 1 if count >= best else 0
+        best = min(best, count)
+        stalled = still >= UNFOLD_STALL
+        if stalled and rings < UNFOLD_RINGS:
+            rings, still = rings + 1, 0
+        elif remeshed < UNFOLD_REMESHES and (stalled or (_defective(faces) & _touch(faces, folded)).any()):
+            redone = _refill(x, faces, folded | (_defective(faces) & _touch(faces, folded)))
+            if redone is not None:
+                x, faces, moved_to = redone
+                index = np.where(index >= 0, moved_to[index], -1)
+                remeshed, rings, best, still = remeshed + 1, 0, len(faces) + 1, 0
+                folded = surface_folds(x, faces, 0.0)
+                continue
+        edges, border_e = unique_edges(faces)
+        W = _adjacency(edges, len(x))
+        deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
+        move = np.zeros(len(x), dtype=bool)
+        move[faces[folded]] = True
+        for _ in range(rings):
+            move |= W @ move.astype(np.float64) > 0
+        move[edges[border_e].ravel()] = False
+        x[move] = 0.5 * x[move] + 0.5 * ((W @ x) / deg[:, None])[move]
+        folded = surface_folds(x, faces, 0.0)
+    if folded.any():
         raise AnimationError(f"{int(folded.sum())} triangles of the face mesh fold over (the surface turns "
-                             f"back on itself) and {passes} smoothing passes did not open them; smooth or "
-                             "re-mesh the surface there")
-    return x
+                             f"back on itself) and {passes} smoothing and re-meshing passes did not open "
+                             "them; smooth or re-mesh the surface there")
+    gone = index < 0
+    if gone.any():
+        index[gone] = cKDTree(x).query(np.asarray(v, dtype=np.float64)[gone])[1]
+    return x, faces, index
 
 
 def _touch(f: I64, tris: NDArray[np.bool_]) -> NDArray[np.bool_]:
