@@ -124,9 +124,10 @@ def test_unfold_re_meshes_the_fan_into_valid_tissue_and_keeps_the_rest(mirrored:
     # the open border is the same loop at the same place, and the surface away from the patch stays
     assert np.array_equal(out[index[border]], x[border])
     assert _border(faces).sum() == border.sum()
-    far = ~near
-    assert np.array_equal(out[index[far]], x[far])
-    assert np.linalg.norm(out[index] - x, axis=1).max() < 3.0
+    kept = index >= 0
+    assert near[~kept].all() and (~kept).any()                # the re-mesh removed fan vertices only
+    assert np.array_equal(out[index[~near]], x[~near])
+    assert np.linalg.norm(out[index[kept]] - x[kept], axis=1).max() < 3.0
     skin_ = build_skin(out, faces, lambda p, nrm: np.full(len(p), 6.0), SkinParams())
     assert corner_quality(skin_.rest, skin_.surface_faces).min() > CORNER_QUALITY
     if mirrored:

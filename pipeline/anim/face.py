@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from pipeline.anim.face_frame import FaceFrame
 from pipeline.anim.lipcut import LipCut, cut_chain, lip_chain, side_of_slit
@@ -148,8 +149,10 @@ def build_face(vertices: F64, faces: I64, landmarks: dict[str, F64],
     wf = weld[np.asarray(faces, dtype=np.int64)]
     wf = wf[(wf[:, 0] != wf[:, 1]) & (wf[:, 1] != wf[:, 2]) & (wf[:, 2] != wf[:, 0])]
     # a fold of the surface itself would leave tissue no inner layer can make valid (and unguarded)
-    wv, wf, kept = unfold_surface(wv, wf)
-    weld = kept[weld]
+    unfolded, wf, kept = unfold_surface(wv, wf)
+    gone = kept < 0
+    kept[gone] = cKDTree(unfolded).query(wv[gone])[1]      # a vertex re-meshed away: its nearest
+    wv, weld = unfolded, kept[weld]
     edges_w, border_e = unique_edges(wf)
     n_w = smooth_normals(vertex_normals(wv, wf)[0], edges_w)
     table = interpolate_depth(wv, pts, deps)

@@ -470,9 +470,9 @@ def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I6
     re-meshed (:func:`_refill`, at most UNFOLD_REMESHES times): at once where they touch an edge that
     is no oriented surface (:func:`_defective`), else when smoothing at UNFOLD_RINGS rings stalls.
 
-    v (nv, 3) mm, f (M, 3). Returns the vertices (n, 3) mm, faces (M', 3) and, per input vertex, its
-    output vertex (a vertex the re-mesh removed: the nearest kept one). Raises AnimationError when
-    folds remain after ``passes``."""
+    v (nv, 3) mm, f (M, 3). Returns the vertices (n, 3) mm (the re-meshes' new ones last), faces
+    (M', 3) and, per input vertex, its output vertex (-1: removed by a re-mesh). Raises
+    AnimationError when folds remain after ``passes``."""
     x, faces = np.array(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
     index = np.arange(len(x))
     rings, remeshed, best, still = 0, 0, len(faces) + 1, 0
@@ -508,9 +508,6 @@ def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I6
         raise AnimationError(f"{int(folded.sum())} triangles of the face mesh fold over (the surface turns "
                              f"back on itself) and {passes} smoothing and re-meshing passes did not open "
                              "them; smooth or re-mesh the surface there")
-    gone = index < 0
-    if gone.any():
-        index[gone] = cKDTree(x).query(np.asarray(v, dtype=np.float64)[gone])[1]
     return x, faces, index
 
 
