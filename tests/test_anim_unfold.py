@@ -6,9 +6,14 @@ four triangles share an edge and the fan turns back on itself (the decimation ke
 same defect is made on a small dome: smoothing alone (no re-mesh) must still refuse it, and
 unfold_surface must re-mesh it into an oriented surface whose tissue is valid, without moving the
 open border or the surface away from the patch, and mirror-symmetrically on a symmetric mesh.
+The seed 2 face.obj holds a fold of the other kind, kept here as data: a fan lying back on the
+surface, an oriented surface that smoothing does not open either; the re-mesh must.
 """
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,6 +35,7 @@ from pipeline.anim.skin import (
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 N = 15          # grid vertices per side (1 mm apart)
+POCKET = Path(__file__).parent / "data" / "fold_pocket_seed2.json"
 
 
 def _dome() -> tuple[F64, I64, I64]:
@@ -133,3 +139,19 @@ def test_unfold_re_meshes_the_fan_into_valid_tissue_and_keeps_the_rest(mirrored:
     if mirrored:
         d, _ = cKDTree(out).query(out * np.array([-1.0, 1.0, 1.0]))
         assert d.max() < 1e-6
+
+
+def test_a_fan_lying_back_on_the_surface_is_re_meshed_where_smoothing_stalls(monkeypatch: pytest.MonkeyPatch) -> None:
+    doc = json.loads(POCKET.read_text())
+    x, g = np.array(doc["vertices_mm"]), np.array(doc["faces"], dtype=np.int64)
+    de = np.concatenate([g[:, [0, 1]], g[:, [1, 2]], g[:, [2, 0]]])
+    assert len(np.unique(de, axis=0)) == len(de)              # no defect of the mesh: a fold of its shape
+    assert surface_folds(x, g, 0.0).any()
+    border = _border(g)
+    out, faces, index = unfold_surface(x, g)
+    assert not surface_folds(out, faces, 0.0).any()
+    assert np.array_equal(out[index[border]], x[border])
+    assert _border(faces).sum() == border.sum()
+    monkeypatch.setattr(skin, "UNFOLD_REMESHES", 0)
+    with pytest.raises(AnimationError, match="fold over"):
+        unfold_surface(x, g)

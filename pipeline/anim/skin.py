@@ -460,6 +460,13 @@ def _refill(v: F64, f: I64, patch: NDArray[np.bool_]) -> tuple[F64, I64, I64] | 
     return np.concatenate(x)[used], index[faces], index[:len(v)]
 
 
+def _neighbours(f: I64, nv: int) -> tuple[sp.csr_matrix, F64, I64]:
+    """Vertex adjacency (nv, nv) of mesh f, vertex degrees (nv,) and the open border's vertices."""
+    edges, border_e = unique_edges(f)
+    W = _adjacency(edges, nv)
+    return W, np.maximum(np.asarray(W.sum(1)).ravel(), 1.0), np.unique(edges[border_e])
+
+
 def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I64, I64]:
     """The surface with its folds (:func:`surface_folds` at reach 0: a decimated flap at a nostril rim,
     a hole fan of the scan turned back on itself, where no inner layer can make the tissue valid)
@@ -477,6 +484,7 @@ def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I6
     index = np.arange(len(x))
     rings, remeshed, best, still = 0, 0, len(faces) + 1, 0
     folded = surface_folds(x, faces, 0.0)
+    W, deg, border = _neighbours(faces, len(x))
     for _ in range(passes):
         if not folded.any():
             break
@@ -484,24 +492,23 @@ def unfold_surface(v: F64, f: I64, passes: int = UNFOLD_PASSES) -> tuple[F64, I6
         still = still + 1 if count >= best else 0
         best = min(best, count)
         stalled = still >= UNFOLD_STALL
-        if stalled and rings < UNFOLD_RINGS:
-            rings, still = rings + 1, 0
-        elif remeshed < UNFOLD_REMESHES and (stalled or (_defective(faces) & _touch(faces, folded)).any()):
-            redone = _refill(x, faces, folded | (_defective(faces) & _touch(faces, folded)))
+        defect = _defective(faces) & _touch(faces, folded)
+        if remeshed < UNFOLD_REMESHES and (defect.any() or (stalled and rings == UNFOLD_RINGS)):
+            redone = _refill(x, faces, folded | defect)
             if redone is not None:
                 x, faces, moved_to = redone
                 index = np.where(index >= 0, moved_to[index], -1)
                 remeshed, rings, best, still = remeshed + 1, 0, len(faces) + 1, 0
                 folded = surface_folds(x, faces, 0.0)
+                W, deg, border = _neighbours(faces, len(x))
                 continue
-        edges, border_e = unique_edges(faces)
-        W = _adjacency(edges, len(x))
-        deg = np.maximum(np.asarray(W.sum(1)).ravel(), 1.0)
+        if stalled and rings < UNFOLD_RINGS:
+            rings, still = rings + 1, 0
         move = np.zeros(len(x), dtype=bool)
         move[faces[folded]] = True
         for _ in range(rings):
             move |= W @ move.astype(np.float64) > 0
-        move[edges[border_e].ravel()] = False
+        move[border] = False
         x[move] = 0.5 * x[move] + 0.5 * ((W @ x) / deg[:, None])[move]
         folded = surface_folds(x, faces, 0.0)
     if folded.any():
