@@ -94,6 +94,11 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
     inc = sp.csr_matrix((np.ones(f.size), (f.ravel(), np.repeat(np.arange(len(f)), 3))),
                         shape=(len(res.full_mesh.vertices), len(f)))
     assert connected_components(inc @ inc.T, directed=False)[0] == 1
+    # an oriented surface, full and reduced: every edge in at most two triangles, each direction once
+    for faces in (f, res.model.faces):
+        directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        assert np.unique(directed, axis=0, return_counts=True)[1].max() == 1
+        assert np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)[1].max() <= 2
     assert acc["filled_patches_outside_nostrils"]["rms_mm"] <= 0.4
     assert acc["filled_patches_all"]["rms_mm"] <= 0.4  # incl. nostril openings (cavities in the truth)
 

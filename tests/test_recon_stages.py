@@ -263,6 +263,28 @@ def test_grid_mesh_and_small_loops() -> None:
     assert np.all(np.sum(nrm * v2[f2].mean(1), axis=1) > 0)
 
 
+def test_small_loops_through_a_shared_corner_stay_manifold() -> None:
+    """Two holes touching at one vertex (one boundary walk passes it twice) close as two fans: every
+    edge in at most two triangles, every directed edge once (seed 3's nostril gave four on one edge)."""
+    n = 9
+    y, x = np.mgrid[0:n, 0:n].astype(float)
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    drop = {(idx[3, 3], idx[3, 4], idx[4, 4]), (idx[4, 4], idx[5, 5], idx[5, 4])}  # share only (4, 4)
+    f = np.array([t for t in tris.tolist() if tuple(t) not in drop], dtype=np.int64)
+    assert len(f) == len(tris) - 2
+    for order in (f, f[::-1]):  # either walk order at the shared corner
+        v2, f2, closed = close_small_loops(v, order)
+        assert closed == 2
+        und = np.sort(np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]]), axis=1)
+        assert np.unique(und, axis=0, return_counts=True)[1].max() == 2
+        directed = np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]])
+        assert np.unique(directed, axis=0, return_counts=True)[1].max() == 1
+        assert len(boundary_components(f2, len(v2))) == 1
+
+
 def test_merge_two_views_of_a_sphere_is_one_layer() -> None:
     rng = np.random.default_rng(1)
     cfg = RangeMeshConfig()

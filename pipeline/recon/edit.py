@@ -383,6 +383,26 @@ def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2:
     return vertices[kept_v], remap[faces[keep_f]], kept_v.astype(np.int64), int((used & ~keep_lab).sum())
 
 
+def simple_cycles(loop: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """A closed vertex cycle (last joins first) split at every vertex it passes twice into simple
+    cycles of ≥ 3 vertices, each in the input's direction."""
+    stack: list[int] = []
+    at: dict[int, int] = {}
+    out: list[list[int]] = []
+    for v in (int(x) for x in loop):
+        if v in at:
+            i = at[v]
+            out.append(stack[i:])
+            for u in stack[i + 1:]:
+                del at[u]
+            del stack[i + 1:]
+        else:
+            at[v] = len(stack)
+            stack.append(v)
+    out.append(stack)
+    return [np.array(c, dtype=np.int64) for c in out if len(c) >= 3]
+
+
 def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int = 80
                       ) -> tuple[F64, NDArray[np.int64], int]:
     """Mesh growth for the small holes the grid triangulation leaves where covered cells touch only
@@ -394,8 +414,10 @@ def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int
     new_f = [faces]
     n = len(vertices)
     closed = 0
-    for loop in loops[1:]:
-        if len(loop) < 3 or len(loop) > max_vertices:
+    # a loop through a vertex twice (two holes touching at a corner) is fanned as its simple cycles:
+    # one fan over it would put that vertex's fan edge in four triangles
+    for loop in (c for lp in loops[1:] for c in simple_cycles(lp)):
+        if len(loop) > max_vertices:
             continue
         c = vertices[loop].mean(axis=0)
         new_v.append(c[None])

@@ -1,6 +1,7 @@
 """Reconstruction benchmark: accuracy figures, time per stage, wall time and peak memory over several
 simulated subjects (wall time of `reconstruct` in this process, `wall_s`, and of the whole
-`station reprocess` command run as a child process, `command_wall_s`, with its peak memory). Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
+`station reprocess` command run as a child process, `command_wall_s`, with its peak memory).
+Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
 
 Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
 clicks; and two with head motion between views (σ 2 mm, 1.5° per view) for the landmark figures:
