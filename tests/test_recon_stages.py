@@ -256,8 +256,8 @@ def test_grid_mesh_and_small_loops() -> None:
     g = SphereGrid(np.zeros(3), -0.3, 0.2, 0.01, rad, np.ones_like(rad), np.zeros(rad.shape, bool))
     v, f, _ = grid_mesh(g)
     assert len(boundary_components(f, len(v))) == 2
-    v2, f2, n = close_small_loops(v, f)
-    assert n == 1 and len(boundary_components(f2, len(v2))) == 1
+    v2, f2, n, fanned = close_small_loops(v, f)
+    assert n == 1 and fanned == 0 and len(boundary_components(f2, len(v2))) == 1
     # new triangles face outwards like the rest
     nrm = np.cross(v2[f2[:, 1]] - v2[f2[:, 0]], v2[f2[:, 2]] - v2[f2[:, 0]])
     assert np.all(np.sum(nrm * v2[f2].mean(1), axis=1) > 0)
@@ -276,8 +276,8 @@ def test_small_loops_through_a_shared_corner_stay_manifold() -> None:
     f = np.array([t for t in tris.tolist() if tuple(t) not in drop], dtype=np.int64)
     assert len(f) == len(tris) - 2
     for order in (f, f[::-1]):  # either walk order at the shared corner
-        v2, f2, closed = close_small_loops(v, order)
-        assert closed == 2
+        v2, f2, closed, fanned = close_small_loops(v, order)
+        assert closed == 2 and fanned == 0
         und = np.sort(np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]]), axis=1)
         assert np.unique(und, axis=0, return_counts=True)[1].max() == 2
         directed = np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]])

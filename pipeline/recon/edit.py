@@ -403,27 +403,73 @@ def simple_cycles(loop: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     return [np.array(c, dtype=np.int64) for c in out if len(c) >= 3]
 
 
+def ear_clip(poly: F64) -> list[tuple[int, int, int]] | None:
+    """Triangles (index triples, counter-clockwise) of a simple counter-clockwise polygon (N, 2) by
+    ear clipping: each cut-off triangle is convex and holds no other polygon vertex, so no two
+    triangles overlap. None if the polygon is not simple (no ear is left)."""
+    idx = list(range(len(poly)))
+    out: list[tuple[int, int, int]] = []
+
+    def cross(o: int, a: int, b: int) -> float:
+        return float((poly[a, 0] - poly[o, 0]) * (poly[b, 1] - poly[o, 1])
+                     - (poly[a, 1] - poly[o, 1]) * (poly[b, 0] - poly[o, 0]))
+
+    while len(idx) > 3:
+        for k in range(len(idx)):
+            a, b, c = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
+            if cross(a, b, c) <= 0.0:
+                continue
+            if any(cross(a, b, q) >= 0.0 and cross(b, c, q) >= 0.0 and cross(c, a, q) >= 0.0
+                   for q in idx if q not in (a, b, c)):
+                continue
+            out.append((a, b, c))
+            del idx[k]
+            break
+        else:
+            return None
+    if cross(idx[0], idx[1], idx[2]) <= 0.0:
+        return None
+    out.append((idx[0], idx[1], idx[2]))
+    return out
+
+
 def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int = 80
-                      ) -> tuple[F64, NDArray[np.int64], int]:
+                      ) -> tuple[F64, NDArray[np.int64], int, int]:
     """Mesh growth for the small holes the grid triangulation leaves where covered cells touch only
-    diagonally: each boundary loop but the outer (longest) one, up to ``max_vertices`` long, is closed
-    by a fan around its centroid, oriented like the surrounding faces. Returns the new mesh and the
-    number of loops closed."""
+    diagonally: each boundary loop but the outer (longest) one, up to ``max_vertices`` long, is
+    closed, oriented like the surrounding faces, by ear clipping in the plane across the faces
+    around it, so that no new triangle overlaps another or folds back over the surface (a fan from the
+    centroid of a loop that bends in that plane did); by a fan around its centroid where the loop is
+    not a simple polygon in that plane (a slit whose two sides cross there). Returns the new mesh,
+    the number of loops closed and how many of them by a fan."""
     loops = boundary_loops(faces)
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
     new_v = [vertices]
     new_f = [faces]
     n = len(vertices)
-    closed = 0
-    # a loop through a vertex twice (two holes touching at a corner) is fanned as its simple cycles:
+    closed = fanned = 0
+    # a loop through a vertex twice (two holes touching at a corner) is closed as its simple cycles:
     # one fan over it would put that vertex's fan edge in four triangles
     for loop in (c for lp in loops[1:] for c in simple_cycles(lp)):
         if len(loop) > max_vertices:
             continue
-        c = vertices[loop].mean(axis=0)
-        new_v.append(c[None])
-        a, b = loop, np.roll(loop, -1)
-        # boundary edge a→b belongs to a face with that direction; the new face runs b→a
-        new_f.append(np.stack([b, a, np.full(len(loop), n)], axis=1))
-        n += 1
         closed += 1
-    return np.concatenate(new_v), np.concatenate(new_f).astype(np.int64), closed
+        # boundary edge a→b belongs to a face with that direction, so the patch runs the loop backwards
+        ring = loop[::-1]
+        normal = vn[ring].sum(axis=0)
+        e1 = vertices[ring[1]] - vertices[ring[0]]
+        e1 -= normal * (e1 @ normal) / max(float(normal @ normal), 1e-12)
+        e2 = np.cross(normal, e1)
+        p = vertices[ring] - vertices[ring].mean(axis=0)
+        tris = ear_clip(np.stack([p @ e1, p @ e2], axis=1)) if np.linalg.norm(e2) > 1e-12 else None
+        if tris is not None:
+            new_f.append(ring[np.array(tris, dtype=np.int64)])
+            continue
+        new_v.append(vertices[loop].mean(axis=0)[None])
+        new_f.append(np.stack([np.roll(loop, -1), loop, np.full(len(loop), n)], axis=1))
+        n += 1
+        fanned += 1
+    return np.concatenate(new_v), np.concatenate(new_f).astype(np.int64), closed, fanned

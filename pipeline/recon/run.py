@@ -316,8 +316,9 @@ def _full_mesh(er: EditResult, min_island_mm2: float) -> FullMesh:
     v, f, kept, n_islands = drop_small_components(v, f, min_island_mm2)
     er.report["mesh_islands_removed"] = n_islands
     filled = er.grid.filled.ravel()[cells[kept]]
-    v2, f2, n_closed = close_small_loops(v, f)
+    v2, f2, n_closed, n_fanned = close_small_loops(v, f)
     er.report["small_loops_closed"] = n_closed
+    er.report["small_loops_fanned"] = n_fanned  # not a simple polygon across its surroundings
     return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
 
 
