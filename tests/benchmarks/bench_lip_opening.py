@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,6 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from reconstructed import reconstructed_model  # noqa: E402
+
 from pipeline.anim.animate import Simulation, prepare_simulation, render_views  # noqa: E402
 from pipeline.anim.embed import bind, deform  # noqa: E402
 from pipeline.anim.errors import AnimationError  # noqa: E402
@@ -37,10 +38,7 @@ from pipeline.anim.face import Face, build_face  # noqa: E402
 from pipeline.anim.facs import controls_from_aus  # noqa: E402
 from pipeline.anim.mouth import RenderMesh  # noqa: E402
 from pipeline.anim.simulate import RunResult, run_to_equilibrium  # noqa: E402
-from pipeline.face_model import FaceModel, load_face_model  # noqa: E402
-from pipeline.recon.run import reconstruct  # noqa: E402
-from pipeline.session_format import read_session  # noqa: E402
-from simulator.sessions import write_simulated_session  # noqa: E402
+from pipeline.face_model import FaceModel  # noqa: E402
 from tests.test_anim_fixtures import small_face  # noqa: E402
 
 NEAR_MOUTH_MM = 5.0      # "near the mouth": within this of the lip line, from this far beyond each corner
@@ -130,27 +128,23 @@ def main() -> None:
     args = ap.parse_args()
     out: dict[str, object] = {}
     for seed in (int(s) for s in args.seeds.split(",")):
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            write_simulated_session(root / "session", seed=seed)
-            reconstruct(read_session(root / "session"), root / "model")
-            model = load_face_model(root / "model")
-            t0 = time.perf_counter()
-            try:
-                sim = prepare_simulation(model)
-            except AnimationError as exc:         # reported per seed, so one bad model does not hide the rest
-                out[f"seed_{seed}"] = {"error": str(exc)}
-                print(json.dumps({f"seed_{seed}": out[f"seed_{seed}"]}), file=sys.stderr, flush=True)
-                continue
-            face = sim.face
-            build_s = time.perf_counter() - t0
-            res, row = _au26(face, sim.landmark_positions)
-            out[f"seed_{seed}"] = {
-                "triangles": len(face.skin.surface_faces), "chain_vertices": len(face.lip_cut.chain),
-                "slit_copies": face.skin.nv - face.lip_cut.n_uncut,
-                "build_and_bind_s": round(build_s, 2), "au26": row,
-                "render_mesh": _render_figures(model, sim, res.x)}
+        model = reconstructed_model(seed)
+        t0 = time.perf_counter()
+        try:
+            sim = prepare_simulation(model)
+        except AnimationError as exc:         # reported per seed, so one bad model does not hide the rest
+            out[f"seed_{seed}"] = {"error": str(exc)}
             print(json.dumps({f"seed_{seed}": out[f"seed_{seed}"]}), file=sys.stderr, flush=True)
+            continue
+        face = sim.face
+        build_s = time.perf_counter() - t0
+        res, row = _au26(face, sim.landmark_positions)
+        out[f"seed_{seed}"] = {
+            "triangles": len(face.skin.surface_faces), "chain_vertices": len(face.lip_cut.chain),
+            "slit_copies": face.skin.nv - face.lip_cut.n_uncut,
+            "build_and_bind_s": round(build_s, 2), "au26": row,
+            "render_mesh": _render_figures(model, sim, res.x)}
+        print(json.dumps({f"seed_{seed}": out[f"seed_{seed}"]}), file=sys.stderr, flush=True)
     v, f, lm, _ = small_face(False, 1500)
     face = build_face(v, f, lm)
     out["small_test_face"] = _au26(face, face.landmark_positions)[1]

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -24,14 +23,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from reconstructed import reconstructed_model  # noqa: E402
+
 from pipeline.anim.animate import SIM_ELEMENTS, simulation_mesh  # noqa: E402
 from pipeline.anim.errors import AnimationError  # noqa: E402
 from pipeline.anim.face_frame import FaceFrame  # noqa: E402
 from pipeline.anim.skin import surface_folds, unfold_surface, weld_vertices  # noqa: E402
-from pipeline.face_model import load_face_model  # noqa: E402
-from pipeline.recon.run import reconstruct  # noqa: E402
-from pipeline.session_format import read_session  # noqa: E402
-from simulator.sessions import write_simulated_session  # noqa: E402
 
 
 def _figures(v: np.ndarray, f: np.ndarray, lm: dict[str, np.ndarray], frame: FaceFrame) -> dict[str, object]:
@@ -76,11 +73,7 @@ def main() -> None:
     args = ap.parse_args()
     out: dict[str, object] = {}
     for seed in (int(s) for s in args.seeds.split(",")):
-        with tempfile.TemporaryDirectory() as tmp:
-            root = Path(tmp)
-            write_simulated_session(root / "session", seed=seed)
-            reconstruct(read_session(root / "session"), root / "model")
-            model = load_face_model(root / "model")
+        model = reconstructed_model(seed)
         lm = {k: np.asarray(p, dtype=np.float64) for k, p in model.landmarks.items()}
         frame = FaceFrame.from_landmarks(lm)
         wv, weld = weld_vertices(model.vertices)
