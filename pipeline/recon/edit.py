@@ -460,11 +460,13 @@ def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int
         # boundary edge a→b belongs to a face with that direction, so the patch runs the loop backwards
         ring = loop[::-1]
         normal = vn[ring].sum(axis=0)
+        normal /= max(float(np.linalg.norm(normal)), 1e-12)
         e1 = vertices[ring[1]] - vertices[ring[0]]
-        e1 -= normal * (e1 @ normal) / max(float(normal @ normal), 1e-12)
-        e2 = np.cross(normal, e1)
+        e1 -= normal * (e1 @ normal)
+        e1 /= max(float(np.linalg.norm(e1)), 1e-12)
+        e2 = np.cross(normal, e1)  # (e1, e2, normal) right-handed: the patch's side is counter-clockwise
         p = vertices[ring] - vertices[ring].mean(axis=0)
-        tris = ear_clip(np.stack([p @ e1, p @ e2], axis=1)) if np.linalg.norm(e2) > 1e-12 else None
+        tris = ear_clip(np.stack([p @ e1, p @ e2], axis=1)) if np.linalg.norm(e2) > 0.5 else None
         if tris is not None:
             new_f.append(ring[np.array(tris, dtype=np.int64)])
             continue
