@@ -1,6 +1,7 @@
 """Reconstruction benchmark: accuracy figures, time per stage, wall time and peak memory over several
 simulated subjects (wall time of `reconstruct` in this process, `wall_s`, and of the whole
-`station reprocess` command run as a child process, `command_wall_s`, with its peak memory).
+`station reprocess` command run as a child process, `command_wall_s`; a forked child's peak RSS
+counts the parent's pages, so memory is this process's peak).
 Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
 
 Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
@@ -725,7 +726,6 @@ def main() -> None:
         "wall_s_max": worst(["wall_s"]),
         "command_wall_s_max": worst(["command_wall_s"]),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "command_peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0,
     }
     json.dump(out, sys.stdout, indent=1)
     print()
