@@ -16,6 +16,7 @@ from pipeline.gltf import build_glb
 from pipeline.recon import cache
 from pipeline.recon.edit import (
     boundary_components,
+    boundary_loops,
     close_small_loops,
     drop_small_components,
     fair_fill,
@@ -276,6 +277,9 @@ def test_small_loops_through_a_shared_corner_stay_manifold() -> None:
     f = np.array([t for t in tris.tolist() if tuple(t) not in drop], dtype=np.int64)
     assert len(f) == len(tris) - 2
     for order in (f, f[::-1]):  # either walk order at the shared corner
+        # the walk turns at the corner so each loop keeps to one hole (without the turn rule one
+        # order walked both as one six-vertex loop)
+        assert sorted(len(lp) for lp in boundary_loops(order, v)[1:]) == [3, 3]
         v2, f2, closed, fanned = close_small_loops(v, order)
         assert closed == 2 and fanned == 0
         und = np.sort(np.concatenate([f2[:, [0, 1]], f2[:, [1, 2]], f2[:, [2, 0]]]), axis=1)

@@ -332,13 +332,30 @@ def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArr
     return comps
 
 
-def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None) -> list[NDArray[np.int64]]:
     """Boundary loops as ordered vertex cycles (following each face's edge direction), longest first.
-    A vertex where two loops touch is walked once per loop."""
+    A vertex where two loops touch is walked once per loop. With ``vertices`` (mm), the walk leaves
+    such a vertex by the edge that turns least counter-clockwise (about the surface normal) from the
+    edge it came by, so each loop keeps to one hole; without, by the first edge found."""
     bnd = boundary_edges(faces)
     nxt: dict[int, list[int]] = {}
     for a, b in bnd:
         nxt.setdefault(int(a), []).append(int(b))
+    vn = None
+    if vertices is not None:
+        fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+        vn = np.zeros_like(vertices)
+        for k in range(3):
+            np.add.at(vn, faces[:, k], fn)
+
+    def turn(u: int, v: int, w: int) -> float:
+        """Counter-clockwise angle (rad, [0, 2π)) about v's normal from v→u to v→w."""
+        assert vertices is not None and vn is not None
+        n = vn[v] / max(float(np.linalg.norm(vn[v])), 1e-12)
+        a, b = vertices[u] - vertices[v], vertices[w] - vertices[v]
+        a, b = a - n * (a @ n), b - n * (b @ n)
+        return float(np.arctan2(np.cross(a, b) @ n, a @ b)) % (2.0 * np.pi)
+
     used: set[tuple[int, int]] = set()
     loops: list[NDArray[np.int64]] = []
     for a0, b0 in bnd:
@@ -353,7 +370,8 @@ def boundary_loops(faces: NDArray[np.int64]) -> list[NDArray[np.int64]]:
             cands = [c for c in nxt.get(e[1], []) if (e[1], c) not in used]
             if not cands:
                 break
-            e = (e[1], cands[0])
+            pick = cands[0] if len(cands) == 1 or vn is None else min(cands, key=lambda c: turn(e[0], e[1], c))
+            e = (e[1], pick)
         loops.append(np.array(loop[:-1] if loop[-1] == loop[0] else loop, dtype=np.int64))
     loops.sort(key=len, reverse=True)
     return loops
@@ -442,7 +460,7 @@ def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int
     centroid of a loop that bends in that plane did); by a fan around its centroid where the loop is
     not a simple polygon in that plane (a slit whose two sides cross there). Returns the new mesh,
     the number of loops closed and how many of them by a fan."""
-    loops = boundary_loops(faces)
+    loops = boundary_loops(faces, vertices)
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
     vn = np.zeros_like(vertices)
     for k in range(3):
