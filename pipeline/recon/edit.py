@@ -332,21 +332,27 @@ def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArr
     return comps
 
 
-def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None) -> list[NDArray[np.int64]]:
+def area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
+    """(N, 3) per vertex, the sum of its triangles' area-weighted normals (mm², not unit length)."""
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn
+
+
+def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None,
+                   normals: F64 | None = None) -> list[NDArray[np.int64]]:
     """Boundary loops as ordered vertex cycles (following each face's edge direction), longest first.
     A vertex where two loops touch is walked once per loop. With ``vertices`` (mm), the walk leaves
-    such a vertex by the edge that turns least counter-clockwise (about the surface normal) from the
-    edge it came by, so each loop keeps to one hole; without, by the first edge found."""
+    such a vertex by the edge that turns least counter-clockwise (about the surface normal,
+    ``normals`` or `area_normals`) from the edge it came by, so each loop keeps to one hole; without,
+    by the first edge found."""
     bnd = boundary_edges(faces)
     nxt: dict[int, list[int]] = {}
     for a, b in bnd:
         nxt.setdefault(int(a), []).append(int(b))
-    vn = None
-    if vertices is not None:
-        fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-        vn = np.zeros_like(vertices)
-        for k in range(3):
-            np.add.at(vn, faces[:, k], fn)
+    vn = None if vertices is None else normals if normals is not None else area_normals(vertices, faces)
 
     def turn(u: int, v: int, w: int) -> float:
         """Counter-clockwise angle (rad, [0, 2π)) about v's normal from v→u to v→w."""
@@ -460,11 +466,8 @@ def close_small_loops(vertices: F64, faces: NDArray[np.int64], max_vertices: int
     centroid of a loop that bends in that plane did); by a fan around its centroid where the loop is
     not a simple polygon in that plane (a slit whose two sides cross there). Returns the new mesh,
     the number of loops closed and how many of them by a fan."""
-    loops = boundary_loops(faces, vertices)
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
+    vn = area_normals(vertices, faces)
+    loops = boundary_loops(faces, vertices, vn)
     new_v = [vertices]
     new_f = [faces]
     n = len(vertices)
