@@ -60,7 +60,7 @@ class RenderMesh:
     convention (v up); texture (H, W, 3) RGB uint8; side (N,) int8: lip each vertex binds to (+1
     upper, -1 lower, 0 either); n_input: the input's vertices, first in order; seam (S, 2): pairs
     (upper vertex, lower copy) that coincide at rest along the cut; bag_faces (M,) bool: the mouth
-    bag's triangles; chain (K,): the welded render chain's positions (K, 3) mm, right corner first."""
+    bag's triangles; chain (K, 3) mm: the welded render chain's positions, right corner first."""
 
     vertices: F64
     faces: I64
