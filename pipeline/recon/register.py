@@ -14,14 +14,13 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
-from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import Intrinsics, apply, homogeneous, invert, pixel_rays, project_points
 from pipeline.recon.errors import LandmarkError, RegistrationError
+from pipeline.recon.powell import powell_landmark_energy, rotvec_matrix
 from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 
 F64 = NDArray[np.float64]
@@ -224,33 +223,6 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
     return out
 
 
-@njit(cache=True, nogil=True)
-def rotvec_matrix(w: F64) -> F64:
-    """Rotation matrix of a rotation vector (rad), Rodrigues' formula."""
-    th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
-
-
-@njit(cache=True, nogil=True)
-def _landmark_energy(x: F64, rel: F64, centre: F64, dst: F64, W: F64, prior: F64) -> float:
-    """Eq. 1 in its Mahalanobis form plus the prior: Σ rᵢᵀ Wᵢ rᵢ + Σ priorⱼ xⱼ², with
-    rᵢ = R(x[:3]) relᵢ + centre + x[3:] − dstᵢ (compiled: Powell calls it thousands of times)."""
-    R = rotvec_matrix(x[:3])
-    e = 0.0
-    r = np.empty(3)
-    for i in range(rel.shape[0]):
-        for a in range(3):
-            r[a] = R[a, 0] * rel[i, 0] + R[a, 1] * rel[i, 1] + R[a, 2] * rel[i, 2] + centre[a] + x[3 + a] - dst[i, a]
-        for a in range(3):
-            e += r[a] * (W[i, a, 0] * r[0] + W[i, a, 1] * r[1] + W[i, a, 2] * r[2])
-    for j in range(6):
-        e += prior[j] * x[j] * x[j]
-    return e
-
-
 def rotvec_T(x: F64, centre: F64) -> F64:
     """Rigid transform from 6 parameters: rotation vector (rad) about ``centre`` and translation (mm)."""
     R = rotvec_matrix(np.asarray(x[:3], dtype=np.float64))
@@ -289,14 +261,13 @@ def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
     # apply(rotvec_T(x, centre), src) − dst = R (src − centre) + centre + t − dst
     args = (np.ascontiguousarray(src - centre), centre, np.ascontiguousarray(dst, dtype=np.float64),
             np.ascontiguousarray(W, dtype=np.float64), pr)
-    res = minimize(_landmark_energy, np.zeros(6), args=args, method="Powell",
-                   options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
-    # Powell's line searches stop at the tolerance; a second start from its answer polishes it
-    res2 = minimize(_landmark_energy, res.x, args=args, method="Powell",
-                    options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
-    T = rotvec_T(res2.x, centre)
-    return T, {"energy_mm2": float(res2.fun), "evaluations": int(res.nfev + res2.nfev),
-               "converged": bool(res.success and res2.success)}
+    # compiled (pipeline.recon.powell): xtol is the line minima's own precision, 1e-6 / 1e-8 being
+    # what scipy's Powell used with its xtol 1e-8 / 1e-10 (it hands its Brent 100 × xtol)
+    x1, _, n1, ok1 = powell_landmark_energy(np.zeros(6), *args, 1e-6, 1e-12, 20000)
+    # the line minima stop at their tolerance; a second start from that answer, directions reset, polishes it
+    x2, f2, n2, ok2 = powell_landmark_energy(x1, *args, 1e-8, 1e-14, 20000)
+    T = rotvec_T(x2, centre)
+    return T, {"energy_mm2": float(f2), "evaluations": int(n1 + n2), "converged": bool(ok1 and ok2)}
 
 
 def turntable_prior(config: RegistrationConfig) -> F64:
