@@ -91,15 +91,18 @@ print(json.dumps({"import_register_s": t1 - t0, "import_scipy_optimize_s": t2 - 
                   "scipy_optimize_loaded_by_recon_run": "scipy.optimize" in sys.modules}))
 """
 
-# `station reprocess` with the former implementation patched in; argv: the bench folder, the CLI's
-BEFORE_COMMAND = """
-import sys
-sys.path.insert(0, sys.argv[1])
-from bench_powell import scipy_powell_landmarks
-from pipeline.recon import register
-register.powell_landmarks = scipy_powell_landmarks
+# `station reprocess`, the former implementation patched in with argv[1] "scipy"; argv[2]: this folder,
+# then the CLI's. At exit, whether the command's process imported scipy.optimize (stderr's last line)
+COMMAND = """
+import atexit, sys
+atexit.register(lambda: print("scipy.optimize" in sys.modules, file=sys.stderr))
+if sys.argv[1] == "scipy":
+    sys.path.insert(0, sys.argv[2])
+    from bench_powell import scipy_powell_landmarks
+    from pipeline.recon import register
+    register.powell_landmarks = scipy_powell_landmarks
 from station.cli import main
-sys.exit(main(sys.argv[2:]))
+sys.exit(main(sys.argv[3:]))
 """
 
 
@@ -213,20 +216,22 @@ def command(root: Path, tmp: Path, runs: int) -> dict[str, Any]:
     """`station reprocess` launch to exit, alternating the implementations."""
     wall: dict[str, list[float]] = {n: [] for n in IMPLEMENTATIONS}
     stage: dict[str, list[float]] = {n: [] for n in IMPLEMENTATIONS}
+    loaded: dict[str, bool] = {}
     for i in range(runs):
         for name in IMPLEMENTATIONS:
             out = tmp / f"cmd-{name}-{i}"
-            cli = ["reprocess", str(root), "--out", str(out), "--no-cache"]
-            argv = [sys.executable, "-m", "station", *cli] if name == "compiled" else \
-                [sys.executable, "-c", BEFORE_COMMAND, str(HERE), *cli]
+            argv = [sys.executable, "-c", COMMAND, name, str(HERE), "reprocess", str(root), "--out", str(out),
+                    "--no-cache"]
             t0 = time.perf_counter()
-            r = subprocess.run(argv, capture_output=True, text=True, cwd=REPO)
+            r = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=300)
             wall[name].append(time.perf_counter() - t0)
             if r.returncode != 0:
                 raise SystemExit(f"station reprocess failed ({name}): {r.stderr.strip()}")
             stage[name].append(json.loads((out / "report.json").read_text())["times_s"]["registration"])
+            loaded[name] = r.stderr.strip().splitlines()[-1] == "True"
     return {name: {"command_wall_s": wall[name], "command_wall_s_median": float(np.median(wall[name])),
-                   "registration_stage_s": stage[name], "registration_stage_s_median": float(np.median(stage[name]))}
+                   "registration_stage_s": stage[name], "registration_stage_s_median": float(np.median(stage[name])),
+                   "scipy_optimize_imported": loaded[name]}
             for name in IMPLEMENTATIONS}
 
 
