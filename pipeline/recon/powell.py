@@ -5,8 +5,9 @@ Numerical Recipes (§10.1–10.2, 10.5): a sweep minimises along each of the n d
 along the sweep's net displacement, which replaces the direction of the largest decrease unless
 Powell's test says the set would lose its conjugacy. The objective is fixed at compile time (numba
 cannot cache a kernel that takes another as an argument), so a whole minimisation runs in compiled
-code: scipy's Powell calling the same compiled energy took 12.7 ms a call, this 1.0 ms, mostly
-scipy's Python wrapper (subject 2's landmark sets, tests/benchmarks/bench_powell.py).
+code: scipy's Powell calling the same compiled energy took 11.6 ms a call, this 0.95 ms, with about as
+many evaluations (1,130 and 1,190): the rest was scipy's Python wrapper (subject 2's landmark sets,
+tests/benchmarks/bench_powell.py).
 
 Parameters x (6,): rotation vector (rad) about the landmarks' centroid, then translation (mm).
 """
