@@ -1,5 +1,3 @@
-import sys
+from station.cli import run
 
-from station.cli import main
-
-sys.exit(main())
+run()

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from drivers.errors import DeviceError
 from pipeline.errors import PipelineError
@@ -50,22 +52,40 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit status."""
+    return _dispatch(argv)[0]
+
+
+def run() -> NoReturn:
+    """The console entry point: ``main`` on sys.argv, then exit. A command that sets
+    ``exit_at_once`` (every file it wrote is closed and nothing it made needs cleaning up) exits
+    without the interpreter's teardown of its modules, 0.1–0.3 s after a reconstruction."""
+    rc, at_once = _dispatch(None)
+    if at_once:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
+def _dispatch(argv: Sequence[str] | None) -> tuple[int, bool]:
     argv = list(sys.argv[1:] if argv is None else argv)
     # the only top-level options are --help and --version, so the first other word names the command
     parser = build_parser(next((a for a in argv if not a.startswith("-")), None))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
-        return EXIT_USER_ERROR
+        return EXIT_USER_ERROR, False
+    at_once = bool(getattr(args, "exit_at_once", False))
     try:
-        return int(args.func(args))
+        return int(args.func(args)), at_once
     except (StationError, PipelineError, DeviceError, OSError) as exc:
         print(f"station {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return EXIT_USER_ERROR, at_once
     except KeyboardInterrupt:
         print(f"station {args.command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return EXIT_INTERRUPTED, at_once
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

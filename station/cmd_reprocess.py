@@ -40,4 +40,5 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="JSON file of per-stage parameters (docs/reconstruction.md)")
     p.add_argument("--no-cache", action="store_true", help="recompute every stage")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.set_defaults(func=run_reprocess)
+    # its files are written and moved into place, its GL contexts released, before it returns
+    p.set_defaults(func=run_reprocess, exit_at_once=True)

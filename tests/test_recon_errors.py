@@ -4,7 +4,10 @@ problem, exit code 2, no traceback, and nothing written that looks like a finish
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +67,25 @@ def test_missing_view(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     write_simulated_session(root, seed=5, spikes=False, views=(("right45", 45.0), ("front", 0.0)))
     err = _reprocess(root, tmp_path / "out", capsys)
     assert "view left45" in err and "no accepted left45 view" in err
+
+
+def test_the_command_exits_at_once_with_its_output_complete(session: Path, tmp_path: Path) -> None:
+    """``python -m station reprocess`` skips the interpreter's teardown (``exit_at_once``): what it
+    printed and wrote is all there, on success and on bad input."""
+    out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout to a pipe is then buffered
+    ok = subprocess.run([sys.executable, "-m", "station", "reprocess", str(session), "--out", str(out), "--json"],
+                        capture_output=True, text=True, env=env)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["vertices"] > 1000
+    for name in OUTPUT_FILES:
+        assert (out / name).is_file(), name
+    assert json.loads((out / "report.json").read_text())["times_s"]["total"] > 0
+    (session / read_session(session).view(_view_id(session, "left45")).range_file).write_bytes(b"not a PNG")
+    bad = subprocess.run([sys.executable, "-m", "station", "reprocess", str(session), "--out", str(tmp_path / "o2")],
+                         capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and bad.stdout == ""
+    assert bad.stderr.count("\n") == 1 and "left45" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_corrupt_view_file(session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -9,19 +9,22 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.face_model import FaceModel
 from pipeline.geometry import Intrinsics, apply, invert
 from pipeline.render import Lighting, Renderer, vertex_normals
 
 if TYPE_CHECKING:
-    from pipeline.recon.run import ReconResult
-    from pipeline.recon.texture import ViewImage
+    from pipeline.recon.rangemesh import RangeMesh
 
 F64 = NDArray[np.float64]
+STUDIO = Lighting()  # the stage images' lighting (the textured ones use the capture's)
 VIEW_COLOURS = [(0.9, 0.45, 0.35), (0.45, 0.8, 0.45), (0.4, 0.55, 0.95), (0.9, 0.85, 0.4)]
 
 
-def _png(path: Path, rgb: NDArray[np.uint8]) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+def _png(rgb: NDArray[np.uint8]) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    return bytes(buf.tobytes())
 
 
 def _heat(x: F64) -> F64:
@@ -30,86 +33,78 @@ def _heat(x: F64) -> F64:
     return np.clip(np.concatenate([1.5 * x, 1.0 - np.abs(2 * x - 1.0), 1.5 * (1 - x)], axis=1), 0.0, 1.0)
 
 
-def write_report_md(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics,
-                    capture_light: Lighting | None = None) -> None:
-    """Render the stage images into out/report_images and write out/report.md."""
-    img_dir = out / "report_images"
-    img_dir.mkdir(exist_ok=True)
-    Kr = K.rgb()
-    poses = result.registration.T_final
+def _cameras(poses: dict[str, F64]) -> dict[str, F64]:
+    """T_scanner_from_model of each view, the reference ("front") first."""
     ref = "front" if "front" in poses else next(iter(poses))
-    cam = {"front": invert(poses[ref])}
-    for n in poses:
-        if n != ref:
-            cam[n] = invert(poses[n])
-    light = Lighting()
+    return {ref: invert(poses[ref]), **{n: invert(T) for n, T in poses.items() if n != ref}}
+
+
+def report_images(meshes: dict[str, RangeMesh], poses: dict[str, F64], full_vertices: F64,
+                  full_faces: NDArray[np.int64], filled: NDArray[np.bool_], model: FaceModel, K: Intrinsics,
+                  capture_light: Lighting | None = None) -> dict[str, bytes]:
+    """PNG images of every stage: each view's spike-corrected mesh from its own scanner, the
+    registered views together (one colour each), the merged, edited surface (filled cells in red)
+    from the first two cameras, the reduced mesh coloured by triangle area (small = blue), the
+    textured model from every camera (relit by ``capture_light``, or unlit) and the atlas at half
+    size. ``meshes`` scanner frame; ``poses`` T_model_from_scanner; ``full_*`` and ``model`` model
+    frame, mm; K: the range intrinsics (rendered at RGB size)."""
+    Kr = K.rgb()
+    cam = _cameras(poses)
+    ref = next(iter(cam))
+    white = (255, 255, 255)
+    out: dict[str, bytes] = {}
     ren = Renderer(400, 400)
-    files: dict[str, str] = {}
+
+    def shots(prefix: str, cams: dict[str, F64 | None], v: F64, f: NDArray[np.int64],
+              light: Lighting | None = STUDIO, **colour: Any) -> None:
+        mesh = ren.upload_mesh(v, f, normals=vertex_normals(v, f), **colour)
+        try:
+            for n, T in cams.items():
+                r = ren.draw(mesh, Kr, T_cam_from_mesh=T, lighting=light, outputs=("color",), background=white)
+                assert r.color is not None
+                out[prefix + n] = _png(r.color)
+        finally:
+            ren.free_mesh(mesh)
+
     try:
-        # 1–2: each view's spike-corrected mesh from its own scanner
-        for i, (n, m) in enumerate(result.meshes.items()):
+        for i, (n, m) in enumerate(meshes.items()):
             v = np.nan_to_num(m.points.reshape(-1, 3))
-            col = np.tile(VIEW_COLOURS[i % 4], (len(v), 1))
-            r = ren.render(v, m.faces, Kr, colors=col, normals=vertex_normals(v, m.faces), lighting=light,
-                           outputs=("color",), background=(255, 255, 255))
-            assert r.color is not None
-            files[f"view_{n}"] = f"report_images/view_{n}.png"
-            _png(out / files[f"view_{n}"], r.color)
-        # 3: registered views together, one colour each
+            shots("view_", {n: None}, v, m.faces, colors=np.tile(VIEW_COLOURS[i % 4], (len(v), 1)))
         vs, fs, cs, off = [], [], [], 0
-        for i, (n, m) in enumerate(result.meshes.items()):
+        for i, (n, m) in enumerate(meshes.items()):
             v = apply(poses[n], np.nan_to_num(m.points.reshape(-1, 3)))
             vs.append(v)
             fs.append(m.faces + off)
             cs.append(np.tile(VIEW_COLOURS[i % 4], (len(v), 1)))
             off += len(v)
-        va, fa = np.concatenate(vs), np.concatenate(fs)
-        r = ren.render(va, fa, Kr, T_cam_from_mesh=cam["front"], normals=vertex_normals(va, fa),
-                       colors=np.concatenate(cs), lighting=light, outputs=("color",), background=(255, 255, 255))
-        assert r.color is not None
-        files["registered"] = "report_images/registered.png"
-        _png(out / files["registered"], r.color)
-        # 4–5: merged and edited surface, filled cells in red
-        fm = result.full_mesh
-        col = np.where(fm.filled[:, None], np.array([[0.9, 0.2, 0.2]]), np.array([[0.85, 0.85, 0.85]]))
-        fn_full = vertex_normals(fm.vertices, fm.faces)
-        for n, T in list(cam.items())[:2]:
-            r = ren.render(fm.vertices, fm.faces, Kr, T_cam_from_mesh=T, colors=col, normals=fn_full, lighting=light,
-                           outputs=("color",), background=(255, 255, 255))
-            assert r.color is not None
-            files[f"merged_{n}"] = f"report_images/merged_{n}.png"
-            _png(out / files[f"merged_{n}"], r.color)
-        # 6: reduced mesh coloured by triangle size (small = blue)
-        fmod = result.model
-        area = 0.5 * np.linalg.norm(np.cross(fmod.vertices[fmod.faces[:, 1]] - fmod.vertices[fmod.faces[:, 0]],
-                                             fmod.vertices[fmod.faces[:, 2]] - fmod.vertices[fmod.faces[:, 0]]), axis=1)
+        shots("", {"registered": cam[ref]}, np.concatenate(vs), np.concatenate(fs), colors=np.concatenate(cs))
+        col = np.where(filled[:, None], np.array([[0.9, 0.2, 0.2]]), np.array([[0.85, 0.85, 0.85]]))
+        shots("merged_", dict(list(cam.items())[:2]), full_vertices, full_faces, colors=col)
+        v, f = model.vertices, model.faces
+        area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
         la = np.log(np.maximum(area, 1e-6))
         lo, hi = np.percentile(la, [2, 98])
-        fv = fmod.vertices[fmod.faces].reshape(-1, 3)
-        ff = np.arange(len(fv)).reshape(-1, 3)
-        fc = np.repeat(_heat((la - lo) / max(hi - lo, 1e-9)), 3, axis=0)
-        r = ren.render(fv, ff, Kr, T_cam_from_mesh=cam["front"], colors=fc, normals=np.repeat(
-                           vertex_normals(fmod.vertices, fmod.faces)[fmod.faces].mean(1), 3, axis=0),
-                       lighting=light, outputs=("color",),
-                       background=(255, 255, 255))
-        assert r.color is not None
-        files["reduced"] = "report_images/reduced.png"
-        _png(out / files["reduced"], r.color)
-        # 7: textured model from every camera, relit by the capture lighting
-        uv_gl = np.stack([fmod.uv[:, 0], 1.0 - fmod.uv[:, 1]], axis=1)
-        fn_red = vertex_normals(fmod.vertices, fmod.faces)
-        for n, T in cam.items():
-            r = ren.render(fmod.vertices, fmod.faces, Kr, T_cam_from_mesh=T, uv=uv_gl, texture=fmod.texture,
-                           normals=fn_red, lighting=capture_light, outputs=("color",), background=(255, 255, 255))
-            assert r.color is not None
-            files[f"textured_{n}"] = f"report_images/textured_{n}.png"
-            _png(out / files[f"textured_{n}"], r.color)
+        # flat shading: each triangle its own three vertices
+        fv = v[f].reshape(-1, 3)
+        shots("", {"reduced": cam[ref]}, fv, np.arange(len(fv)).reshape(-1, 3),
+              colors=np.repeat(_heat((la - lo) / max(hi - lo, 1e-9)), 3, axis=0))
+        shots("textured_", dict(cam), v, f, capture_light, uv=np.stack([model.uv[:, 0], 1.0 - model.uv[:, 1]], axis=1),
+              texture=model.texture)
     finally:
         ren.release()
-    _png(out / "report_images/texture.png", np.asarray(cv2.resize(result.model.texture, None, fx=0.5, fy=0.5),
-                                                       dtype=np.uint8))
-    files["texture"] = "report_images/texture.png"
-    (out / "report.md").write_text(_markdown(result.report, files))
+    out["texture"] = _png(np.asarray(cv2.resize(model.texture, None, fx=0.5, fy=0.5), dtype=np.uint8))
+    return out
+
+
+def write_report_md(out: Path, report: dict[str, Any], images: dict[str, bytes]) -> None:
+    """Write ``images`` (name → PNG) into out/report_images and the report into out/report.md."""
+    img_dir = out / "report_images"
+    img_dir.mkdir(exist_ok=True)
+    files: dict[str, str] = {}
+    for name, png in images.items():
+        files[name] = f"report_images/{name}.png"
+        (out / files[name]).write_bytes(png)
+    (out / "report.md").write_text(_markdown(report, files))
 
 
 def _fmt(x: Any) -> str:

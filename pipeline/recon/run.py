@@ -302,7 +302,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
               "figures": figures, "times_s": times, "provenance": cache.provenance,
               "poses_model_from_scanner": {n: T.tolist() for n, T in reg.T_final.items()}}
     result = ReconResult(out, model, report, reg, meshes, spike_masks, spike_excluded, fm, er, tr)
-    timed("outputs", lambda: _write_outputs(out, result, imgs, K, cfg, t_start))
+    timed("outputs", lambda: _write_outputs(out, result, K, cfg, t_start))
     return result
 
 
@@ -322,9 +322,8 @@ def _full_mesh(er: EditResult, min_island_mm2: float) -> FullMesh:
     return FullMesh(v2, f2, np.concatenate([filled, np.ones(len(v2) - len(v), dtype=bool)]))
 
 
-def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Intrinsics,
-                   cfg: ReconConfig, t_start: float) -> None:
-    from pipeline.recon.report import write_report_md
+def _write_outputs(out: Path, result: ReconResult, K: Intrinsics, cfg: ReconConfig, t_start: float) -> None:
+    from pipeline.recon.report import report_images, write_report_md
     from pipeline.render import Lighting
 
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".partial-"))
@@ -336,9 +335,12 @@ def _write_outputs(out: Path, result: ReconResult, imgs: list[ViewImage], K: Int
         if cfg.report_images:
             t0 = time.perf_counter()
             light = Lighting(ambient=cfg.texture.ambient, lights=cfg.texture.lights) if cfg.texture.delight else None
-            write_report_md(tmp, result, imgs, K, light)
+            fm, poses = result.full_mesh, result.registration.T_final
+            images = report_images(result.meshes, poses, fm.vertices, fm.faces, fm.filled, m, K, light)
             result.report["times_s"]["report_images"] = time.perf_counter() - t0
         result.report["times_s"]["total"] = time.perf_counter() - t_start
+        if cfg.report_images:
+            write_report_md(tmp, result.report, images)
         (tmp / "report.json").write_text(json.dumps(result.report, indent=1, default=_json_default) + "\n")
         # move into place; report.json last marks the result complete
         old = out / "report.json"
