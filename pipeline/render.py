@@ -22,6 +22,7 @@ from any thread (calls are serialised by a lock; the context is made current per
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -235,6 +236,14 @@ def projection_rows(K: Intrinsics, width: int, height: int, near_mm: float, far_
     ], dtype=np.float32)
 
 
+@functools.cache
+def _gl_libraries() -> dict[str, str]:
+    """libGL and libEGL as glcontext finds them, looked up once per process: glcontext otherwise
+    runs ``ldconfig -p`` for each on every context it creates (≈ 5 ms apiece, ten per reprocess)."""
+    from ctypes.util import find_library
+    return {k: v for k, v in (("libgl", find_library("GL")), ("libegl", find_library("EGL"))) if v}
+
+
 class Renderer:
     """Headless renderer of fixed image size ``width`` × ``height`` pixels.
 
@@ -256,7 +265,7 @@ class Renderer:
     # -- context -----------------------------------------------------------------------------
     def _context(self) -> moderngl.Context:
         if self._ctx is None:
-            ctx = moderngl.create_standalone_context(backend="egl")  # type: ignore[arg-type]  # stub is wrong
+            ctx = moderngl.create_standalone_context(backend="egl", **_gl_libraries())  # type: ignore[arg-type]
             # Release it from the creating thread so any thread can make it current per call.
             ctx.__exit__(None, None, None)
             with ctx:
