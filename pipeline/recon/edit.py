@@ -24,7 +24,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
-from pipeline.recon.merge import SphereGrid, grid_mesh
+from pipeline.recon.merge import SphereGrid, grid_triangles, triangle_cosines
 
 F64 = NDArray[np.float64]
 
@@ -274,8 +274,10 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
         # views end) as far as they connect to the surface; they stay measured, not filled
         border = np.isfinite(grid.weak_radius) & ~full
         lab_b, _ = ndimage.label(full | border, structure=np.ones((3, 3)))
-        touching = np.unique(lab_b[kept])
-        border &= np.isin(lab_b, touching[touching > 0])
+        touching = np.zeros(int(lab_b.max()) + 1, dtype=bool)
+        touching[lab_b[kept]] = True
+        touching[0] = False
+        border &= touching[lab_b]
     soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
     tension = (spacing_mm / config.tension_mm) ** 2 if config.tension_mm > 0 else 0.0
     occluding = occluding_rim(r, new | border, config.occluding_slope * spacing_mm,
@@ -289,18 +291,23 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
     # triangles cannot; in 3-D a fold shows as a triangle facing the centre, which grid_mesh would drop.
-    verts, faces, cells = grid_mesh(out, max_slope_deg=90.0)
-    tri_new = out.filled.ravel()[cells[faces]].any(axis=1)
-    n3 = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    radial = verts[faces].mean(axis=1) - grid.centre
-    folded = int(((np.sum(n3 * radial, axis=1) <= 0) & tri_new).sum())
+    # (grid_mesh's triangles at 90°, of which only those touching a filled cell are looked at)
+    tris = grid_triangles(np.isfinite(out.radius))
+    tris = tris[out.filled.ravel()[tris].any(axis=1)]
+    P = out.points().reshape(-1, 3)
+    tris = tris[triangle_cosines(P, tris, grid.centre) > np.cos(np.radians(90.0))]
+    pa, pb, pc = P[tris[:, 0]], P[tris[:, 1]], P[tris[:, 2]]
+    n3 = np.cross(pb - pa, pc - pa)
+    radial = np.stack([pa, pb, pc], axis=1).mean(axis=1) - grid.centre
+    folded = int((np.sum(n3 * radial, axis=1) <= 0).sum())
+    n_new = len(tris)
     report: dict[str, object] = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
               "weak_border_cells_faired": int((border & np.isfinite(r)).sum()),
               "occluding_rim_cells": int(occluding.sum()),
               "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
               "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
               "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),
-              "new_triangles": int(tri_new.sum()), "new_triangles_folded": folded}
+              "new_triangles": n_new, "new_triangles_folded": folded}
     return EditResult(grid=out, report=report)
 
 
@@ -335,10 +342,10 @@ def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArr
 def area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
     """(N, 3) per vertex, the sum of its triangles' area-weighted normals (mm², not unit length)."""
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn
+    # one bincount per coordinate over the corners in the order np.add.at took them: the same sums
+    idx = faces.T.ravel()
+    w = np.concatenate([fn, fn, fn])
+    return np.stack([np.bincount(idx, weights=w[:, k], minlength=len(vertices)) for k in range(3)], axis=1)
 
 
 def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None,
@@ -390,9 +397,11 @@ def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2:
     triangulation separates (one diagonal per cell, steep triangles left out), so it is repeated on
     the mesh. Returns vertices, faces, the kept input vertex of each output vertex, and the number of
     components removed. vertices (N, 3) mm, faces (M, 3)."""
-    nv, m = len(vertices), len(faces)
-    inc = sp.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))), shape=(nv, m))
-    n, lab = connected_components(inc @ inc.T, directed=False)
+    nv = len(vertices)
+    # two of each face's edges join its three vertices (the labels depend only on the partition)
+    e = np.concatenate([faces[:, :2], faces[:, 1:]])
+    n, lab = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)),
+                                  directed=False)
     tri_lab = lab[faces[:, 0]]
     p = vertices[faces]
     area = np.bincount(tri_lab, weights=0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1),
@@ -401,7 +410,9 @@ def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2:
     keep_lab[int(np.argmax(area))] = True
     used = np.bincount(tri_lab, minlength=n) > 0
     keep_f = keep_lab[tri_lab]
-    kept_v = np.unique(faces[keep_f])
+    mask = np.zeros(nv, dtype=bool)
+    mask[faces[keep_f]] = True
+    kept_v = np.flatnonzero(mask)
     remap = np.full(nv, -1, dtype=np.int64)
     remap[kept_v] = np.arange(len(kept_v))
     return vertices[kept_v], remap[faces[keep_f]], kept_v.astype(np.int64), int((used & ~keep_lab).sum())

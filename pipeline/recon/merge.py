@@ -378,18 +378,34 @@ def grid_mesh(grid: SphereGrid, max_slope_deg: float = 85.0) -> tuple[F64, NDArr
     direction (a depth jump seen from the centre) are left out."""
     h, w = grid.shape
     P = grid.points().reshape(-1, 3)
-    valid = np.isfinite(grid.radius).ravel()
-    idx = np.arange(h * w).reshape(h, w)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    # row 0 on top (ψ high), columns grow with φ (towards +X seen from outside): (a, c, b) is CCW from outside
-    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
-    tris = tris[np.all(valid[tris], axis=1)]
-    pa, pb, pc = P[tris[:, 0]], P[tris[:, 1]], P[tris[:, 2]]
-    n = np.cross(pb - pa, pc - pa)
-    radial = (pa + pb + pc) / 3.0 - grid.centre
-    cosang = np.sum(n * radial, 1) / (np.linalg.norm(n, axis=1) * np.linalg.norm(radial, axis=1) + 1e-300)
-    tris = tris[cosang > np.cos(np.radians(max_slope_deg))]
-    used = np.unique(tris)
+    tris = grid_triangles(np.isfinite(grid.radius))
+    tris = tris[triangle_cosines(P, tris, grid.centre) > np.cos(np.radians(max_slope_deg))]
+    # the used cells in increasing order, as np.unique would give them (a mask is ~20× cheaper)
+    mask = np.zeros(h * w, dtype=bool)
+    mask[tris] = True
+    used = np.flatnonzero(mask)
     remap = np.full(h * w, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     return P[used], remap[tris], used.astype(np.int64)
+
+
+def grid_triangles(valid: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """The grid's triangles (M, 3) of flat cell indices whose three cells are ``valid`` (H, W): per
+    quad (a, b / c, d) first every (a, c, b), then every (b, c, d), each in row-major quad order —
+    CCW seen from outside (row 0 on top, ψ high; columns grow with φ, towards +X)."""
+    h, w = valid.shape
+    idx = np.arange(h * w, dtype=np.int64).reshape(h, w)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    va, vb, vc, vd = valid[:-1, :-1], valid[:-1, 1:], valid[1:, :-1], valid[1:, 1:]
+    upper, lower = va & vc & vb, vb & vc & vd
+    return np.concatenate([np.stack([a[upper], c[upper], b[upper]], -1),
+                           np.stack([b[lower], c[lower], d[lower]], -1)])
+
+
+def triangle_cosines(points: F64, tris: NDArray[np.int64], centre: F64) -> F64:
+    """Cosine (M,) between each triangle's normal (points (N, 3) mm, tris (M, 3)) and the radial
+    direction from ``centre`` through its centroid: 1 facing straight out, ≤ 0 facing the centre."""
+    pa, pb, pc = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    n = np.cross(pb - pa, pc - pa)
+    radial = (pa + pb + pc) / 3.0 - centre
+    return np.asarray(np.sum(n * radial, 1) / (np.linalg.norm(n, axis=1) * np.linalg.norm(radial, axis=1) + 1e-300))
