@@ -11,9 +11,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from itertools import combinations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
@@ -281,39 +281,114 @@ def turntable_prior(config: RegistrationConfig) -> F64:
     return np.array([1.0 / var_rot] * 3 + [1.0 / var_tr] * 3)
 
 
+@njit(cache=True, nogil=True)
+def _plane_frame(p0: F64, p1: F64, p2: F64, E: F64) -> None:
+    """E (3, 3) ← right-handed orthonormal frame (columns: along p1 − p0, in-plane across it,
+    normal) of the plane through three points."""
+    a0, a1, a2 = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+    b0, b1, b2 = p2[0] - p0[0], p2[1] - p0[1], p2[2] - p0[2]
+    la = max(np.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-300)
+    n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    ln = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-300)
+    E[0, 0], E[1, 0], E[2, 0] = a0 / la, a1 / la, a2 / la
+    E[0, 2], E[1, 2], E[2, 2] = n0 / ln, n1 / ln, n2 / ln
+    E[0, 1] = E[1, 2] * E[2, 0] - E[2, 2] * E[1, 0]
+    E[1, 1] = E[2, 2] * E[0, 0] - E[0, 2] * E[2, 0]
+    E[2, 1] = E[0, 2] * E[1, 0] - E[1, 2] * E[0, 0]
+
+
+@njit(cache=True, nogil=True)
+def _consensus_kernel(src: F64, dst: F64, tol_mm: float) -> tuple[int, NDArray[np.bool_]]:
+    """Best 3-landmark rigid fit of src → dst (N, 3) mm over all triplets i < j < k (lexicographic):
+    its inlier count (−1 if every triplet is near-collinear) and inlier mask. Three points span a
+    plane, so the Kabsch rotation (the SVD's, no reflection) is the one taking src's plane onto dst's
+    followed by the 2-D Procrustes rotation in it; of the two ways to map the plane's normal, the
+    one with the larger 2-D correlation (σ₁ + σ₂ against σ₁ − σ₂) is Kabsch's."""
+    n = src.shape[0]
+    best_count, best_sse = -1, 0.0
+    best = np.zeros(n, dtype=np.bool_)
+    e = np.empty(n)
+    xs, xd = np.empty((3, 3)), np.empty((3, 3))  # centred triplets, one point a row
+    Es, Fd, R = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    ps, pd = np.empty((3, 2)), np.empty((3, 2))  # in-plane coordinates
+    cs, cd, t = np.empty(3), np.empty(3), np.empty(3)
+    for i in range(n - 2):
+        for j in range(i + 1, n - 1):
+            for k in range(j + 1, n):
+                for a in range(3):
+                    cs[a] = (src[i, a] + src[j, a] + src[k, a]) / 3.0
+                    cd[a] = (dst[i, a] + dst[j, a] + dst[k, a]) / 3.0
+                    xs[0, a], xs[1, a], xs[2, a] = src[i, a] - cs[a], src[j, a] - cs[a], src[k, a] - cs[a]
+                    xd[0, a], xd[1, a], xd[2, a] = dst[i, a] - cd[a], dst[j, a] - cd[a], dst[k, a] - cd[a]
+                # near-collinear dst triplet (σ₂ ≤ 0.1 σ₁ of the centred points) fixes no rotation about
+                # its line; σ₁² + σ₂² = tr G, σ₁²σ₂² = e₂(G) (sum of G's principal 2×2 minors), G = xdᵀxd
+                g00 = xd[0, 0] ** 2 + xd[1, 0] ** 2 + xd[2, 0] ** 2
+                g11 = xd[0, 1] ** 2 + xd[1, 1] ** 2 + xd[2, 1] ** 2
+                g22 = xd[0, 2] ** 2 + xd[1, 2] ** 2 + xd[2, 2] ** 2
+                g01 = xd[0, 0] * xd[0, 1] + xd[1, 0] * xd[1, 1] + xd[2, 0] * xd[2, 1]
+                g02 = xd[0, 0] * xd[0, 2] + xd[1, 0] * xd[1, 2] + xd[2, 0] * xd[2, 2]
+                g12 = xd[0, 1] * xd[0, 2] + xd[1, 1] * xd[1, 2] + xd[2, 1] * xd[2, 2]
+                tr = g00 + g11 + g22
+                e2 = g00 * g11 - g01 * g01 + g00 * g22 - g02 * g02 + g11 * g22 - g12 * g12
+                s1 = 0.5 * (tr + np.sqrt(max(tr * tr - 4.0 * e2, 0.0)))  # σ₁²
+                if not (s1 > 1e-18 and e2 / s1 > 0.01 * s1):
+                    continue
+                _plane_frame(src[i], src[j], src[k], Es)
+                _plane_frame(dst[i], dst[j], dst[k], Fd)
+                for m in range(3):
+                    for c in range(2):
+                        ps[m, c] = xs[m, 0] * Es[0, c] + xs[m, 1] * Es[1, c] + xs[m, 2] * Es[2, c]
+                        pd[m, c] = xd[m, 0] * Fd[0, c] + xd[m, 1] * Fd[1, c] + xd[m, 2] * Fd[2, c]
+                C, S, Cf, Sf = 0.0, 0.0, 0.0, 0.0
+                for m in range(3):
+                    C += ps[m, 0] * pd[m, 0] + ps[m, 1] * pd[m, 1]
+                    S += ps[m, 0] * pd[m, 1] - ps[m, 1] * pd[m, 0]
+                    Cf += ps[m, 0] * pd[m, 0] - ps[m, 1] * pd[m, 1]
+                    Sf += ps[m, 0] * pd[m, 1] + ps[m, 1] * pd[m, 0]
+                if Cf * Cf + Sf * Sf > C * C + S * S:  # normal onto −normal: src frame (e1, −e2, −n)
+                    for a in range(3):
+                        Es[a, 1], Es[a, 2] = -Es[a, 1], -Es[a, 2]
+                    C, S = Cf, Sf
+                r = max(np.sqrt(C * C + S * S), 1e-300)
+                co, si = C / r, S / r
+                # R = Fd · [[co, −si, 0], [si, co, 0], [0, 0, 1]] · Esᵀ
+                for a in range(3):
+                    f0 = Fd[a, 0] * co + Fd[a, 1] * si
+                    f1 = -Fd[a, 0] * si + Fd[a, 1] * co
+                    for b in range(3):
+                        R[a, b] = f0 * Es[b, 0] + f1 * Es[b, 1] + Fd[a, 2] * Es[b, 2]
+                    t[a] = cd[a] - (R[a, 0] * cs[0] + R[a, 1] * cs[1] + R[a, 2] * cs[2])
+                count, sse = 0, 0.0
+                for m in range(n):
+                    d2 = 0.0
+                    for a in range(3):
+                        ra = R[a, 0] * src[m, 0] + R[a, 1] * src[m, 1] + R[a, 2] * src[m, 2] + t[a] - dst[m, a]
+                        d2 += ra * ra
+                    e[m] = np.sqrt(d2)
+                    if e[m] < tol_mm:
+                        count += 1
+                        sse += d2
+                    else:
+                        sse += tol_mm * tol_mm
+                if count > best_count or (count == best_count and sse < best_sse):
+                    best_count, best_sse = count, sse
+                    for m in range(n):
+                        best[m] = e[m] < tol_mm
+    return best_count, best
+
+
 def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDArray[np.bool_]:
     """Landmarks consistent (within tol_mm) with the best rigid fit of any three of them (all triplets).
 
-    Best: most inliers, then the least truncated squared error; the first such triplet in
-    lexicographic order. Vectorised over triplets: 40 landmarks are 9,880 of them."""
+    Best: most inliers, then the least truncated squared error Σ min(eᵢ, tol_mm)²; the first such
+    triplet in lexicographic order. Near-collinear triplets (in dst) are not tried. Compiled: 40
+    landmarks are 9,880 triplets, each a closed-form Kabsch fit and an inlier count."""
     n = len(src)
     if n <= min_count:
         return np.ones(n, dtype=bool)
-    tri = np.array(list(combinations(range(n), 3)), dtype=np.int64)
-    best_key: tuple[int, float] = (-1, 0.0)
-    best = np.ones(n, dtype=bool)
-    for lo in range(0, len(tri), 4096):
-        t = tri[lo:lo + 4096]
-        S, D = src[t], dst[t]                                   # (T, 3, 3): three points each
-        cs, cd = S.mean(1, keepdims=True), D.mean(1, keepdims=True)
-        sv = np.linalg.svd(D - cd, compute_uv=False)
-        # a near-collinear triplet fixes no rotation about its line
-        ok = (sv[:, 0] > 1e-9) & (sv[:, 1] > 0.1 * sv[:, 0])
-        U, _, Vt = np.linalg.svd(np.swapaxes(S - cs, 1, 2) @ (D - cd))
-        V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
-        sign = np.sign(np.linalg.det(V @ Ut))
-        diag = np.stack([np.ones_like(sign), np.ones_like(sign), sign], axis=1)
-        R = V @ (diag[:, :, None] * np.eye(3)) @ Ut                # Kabsch, no reflection
-        moved = np.einsum("tij,nj->tni", R, src) + (cd - np.einsum("tij,tkj->tki", R, cs))
-        e = np.linalg.norm(moved - dst[None], axis=2)           # (T, n)
-        count = np.where(ok, (e < tol_mm).sum(1), -1)
-        sse = np.sum(np.minimum(e, tol_mm) ** 2, axis=1)
-        top = count == count.max()
-        k = int(np.flatnonzero(top)[np.argmin(sse[top])])
-        key = (int(count[k]), -float(sse[k]))
-        if count[k] >= 0 and key > best_key:
-            best_key, best = key, e[k] < tol_mm
-    return best if best.sum() >= min_count else np.ones(n, dtype=bool)
+    count, best = _consensus_kernel(np.ascontiguousarray(src, dtype=np.float64),
+                                    np.ascontiguousarray(dst, dtype=np.float64), float(tol_mm))
+    return best if count >= 0 and best.sum() >= min_count else np.ones(n, dtype=bool)
 
 
 def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
