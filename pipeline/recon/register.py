@@ -593,6 +593,41 @@ def sample_quadrics(quadric: F64, uv: F64, K: Intrinsics) -> tuple[F64, NDArray[
     return pixel_rays(uv, K) * z[:, None], ok
 
 
+@njit(cache=True, nogil=True)
+def _sample_quadric_attrs(quadric: F64, attrs: F64, uv: F64) -> tuple[F64, NDArray[np.bool_], F64,
+                                                                      NDArray[np.bool_]]:
+    """`sample_quadrics`' depth z (N,) and `sample_grid` of ``attrs`` (N, C) at range pixel coords uv
+    (N, 2) in one pass, with the same arithmetic in the same order (bit-identical); each with its
+    validity (inside the grid, finite)."""
+    h, w = quadric.shape[0], quadric.shape[1]
+    nc = attrs.shape[2]
+    n = uv.shape[0]
+    z, ab = np.empty(n), np.empty((n, nc))
+    ok_q, ok_a = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        u, v = uv[i, 0], uv[i, 1]
+        inside = u >= 0 and v >= 0 and u <= w - 1 and v <= h - 1
+        u0 = min(max(int(np.floor(u)), 0), w - 2)
+        v0 = min(max(int(np.floor(v)), 0), h - 2)
+        fu, fv = min(max(u - u0, 0.0), 1.0), min(max(v - v0, 0.0), 1.0)
+        zi = 0.0
+        for dv, du, wt in ((0, 0, (1 - fu) * (1 - fv)), (0, 1, fu * (1 - fv)), (1, 0, (1 - fu) * fv),
+                           (1, 1, fu * fv)):
+            c = quadric[v0 + dv, u0 + du]
+            a, b = fu - du, fv - dv
+            zi += wt * (c[0] + c[1] * a + c[2] * b + c[3] * a * a + c[4] * b * b + c[5] * a * b)
+        z[i] = zi
+        ok_q[i] = inside and np.isfinite(zi)
+        fin = True
+        for ch in range(nc):
+            x = ((1 - fv) * ((1 - fu) * attrs[v0, u0, ch] + fu * attrs[v0, u0 + 1, ch])
+                 + fv * ((1 - fu) * attrs[v0 + 1, u0, ch] + fu * attrs[v0 + 1, u0 + 1, ch]))
+            ab[i, ch] = x
+            fin = fin and np.isfinite(x)
+        ok_a[i] = inside and fin
+    return z, ok_q, ab, ok_a
+
+
 def pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrinsics, stride: int,
                           reject_mm: float, config: RegistrationConfig) -> tuple[F64, F64, F64, F64]:
     """Projective association: A's samples projected into B's range grid, B's surface sampled there.
@@ -607,10 +642,16 @@ def pair_correspondences(va: IcpView, vb: IcpView, Ta: F64, Tb: F64, K: Intrinsi
     nm = na @ Ta[:3, :3].T
     uv = project_points(apply(invert(Tb), pm), K)
     # lookup along B's ray through p keeps the in-plane offset p − q small, so normal noise adds little
-    qb, ok_q = sample_grid(vb.surface, uv) if vb.quadric is None else sample_quadrics(vb.quadric, uv, K)
-    ab, ok_n = sample_grid(vb.attrs, uv)
-    ok = ok_q & ok_n & (ab[:, 3] > 0.999)
-    qb, nb, sb, cb = qb[ok], ab[ok, :3], ab[ok, 4], ab[ok, 5]
+    if vb.quadric is None:
+        qb, ok_q = sample_grid(vb.surface, uv)
+        ab, ok_n = sample_grid(vb.attrs, uv)
+        ok = ok_q & ok_n & (ab[:, 3] > 0.999)
+        qb = qb[ok]
+    else:  # sample_quadrics and sample_grid(attrs) fused; the rays only where kept
+        zq, ok_q, ab, ok_n = _sample_quadric_attrs(vb.quadric, vb.attrs, np.ascontiguousarray(uv))
+        ok = ok_q & ok_n & (ab[:, 3] > 0.999)
+        qb = pixel_rays(uv[ok], K) * zq[ok, None]
+    nb, sb, cb = ab[ok, :3], ab[ok, 4], ab[ok, 5]
     nb /= np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-12)
     qm = apply(Tb, qb)
     nbm = nb @ Tb[:3, :3].T
