@@ -149,7 +149,27 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float, m
     ``min_fraction`` of its window measured with the six coefficients well determined by those
     samples, and their depths spanning ≤ ``max_range_mm``), and the window's weighted residual
     RMS (mm). All sums are correlations of the image with fixed kernels (missing samples weigh
-    zero), so the cost does not depend on the window."""
+    zero), so the cost does not depend on the window. They are made over the measured samples'
+    bounding box with a 2r margin of missing ones (the same numbers: every window reaching past it
+    holds missing samples only, as the constant and reflected borders of the filters do)."""
+    valid = np.isfinite(z)
+    h, w = z.shape
+    c = np.zeros(z.shape + (6,))
+    ok = np.zeros(z.shape, dtype=bool)
+    res = np.zeros(z.shape)
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    if len(rows) == 0:
+        return c, ok, res
+    m = 2 * radius_px
+    box = (slice(max(int(rows[0]) - m, 0), min(int(rows[-1]) + 1 + m, h)),
+           slice(max(int(cols[0]) - m, 0), min(int(cols[-1]) + 1 + m, w)))
+    c[box], ok[box], res[box] = _fit_quadrics_box(z[box], sigma_px, radius_px, max_range_mm, min_fraction)
+    return c, ok, res
+
+
+def _fit_quadrics_box(z: F64, sigma_px: float, radius_px: int, max_range_mm: float, min_fraction: float
+                      ) -> tuple[F64, NDArray[np.bool_], F64]:
+    """`fit_quadrics` over the whole of ``z``."""
     valid = np.isfinite(z)
     vf = valid.astype(np.float64)
     z0 = np.where(valid, z, 0.0)
@@ -157,12 +177,19 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float, m
     t = np.arange(-r, r + 1, dtype=np.float64)
     g1 = np.exp(-0.5 * t**2 / sigma_px**2)
 
-    def corr(img: F64, p: int, q: int) -> F64:
-        """Σ over the window of g · du^p dv^q · img (the Gaussian kernel is separable)."""
-        a = ndimage.correlate1d(img, g1 * t**p, axis=1, mode="constant")
+    def rows(img: F64, p: int) -> F64:
+        """Σ along each row of the window of g · du^p · img (the Gaussian kernel is separable)."""
+        return np.asarray(ndimage.correlate1d(img, g1 * t**p, axis=1, mode="constant"))
+
+    def cols(a: F64, q: int) -> F64:
         return np.asarray(ndimage.correlate1d(a, g1 * t**q, axis=0, mode="constant"))
 
-    mom = {(p, q): corr(vf, p, q) for p in range(5) for q in range(5 - p)}
+    def corrs(img: F64, pqs: list[tuple[int, int]]) -> dict[tuple[int, int], F64]:
+        """Σ over the window of g · du^p dv^q · img per (p, q), each row pass done once."""
+        by_p = {p: rows(img, p) for p in sorted({p for p, _ in pqs})}
+        return {(p, q): cols(by_p[p], q) for p, q in pqs}
+
+    mom = corrs(vf, [(p, q) for p in range(5) for q in range(5 - p)])
     full = ndimage.minimum_filter(vf, size=2 * r + 1, mode="constant") > 0
     count = ndimage.uniform_filter(vf, size=2 * r + 1, mode="constant") * (2 * r + 1) ** 2
     ok = full | (valid & (count >= min_fraction * (2 * r + 1) ** 2 - 1e-6))
@@ -170,25 +197,34 @@ def fit_quadrics(z: F64, sigma_px: float, radius_px: int, max_range_mm: float, m
             - ndimage.minimum_filter(np.where(valid, z, np.inf), size=2 * r + 1))
     ok &= span <= max_range_mm
     # depths relative to the window's weighted mean, for a well-conditioned residual
-    s0 = corr(z0, 0, 0)
+    sz = corrs(z0, list(_MONOMIALS))
+    s0 = sz[(0, 0)]
     zc = s0 / np.maximum(mom[(0, 0)], 1e-12)
-    rhs = np.stack([corr(z0, p, q) - zc * mom[(p, q)] for p, q in _MONOMIALS], axis=-1)
-    zz = corr(z0 * z0, 0, 0) - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
-    A = np.stack([np.stack([mom[(pa + pb, qa + qb)][ok] for pb, qb in _MONOMIALS], -1)
-                  for pa, qa in _MONOMIALS], -2)
+    rhs = np.stack([sz[pq] - zc * mom[pq] for pq in _MONOMIALS], axis=-1)
+    zz = cols(rows(z0 * z0, 0), 0) - 2.0 * zc * s0 + zc * zc * mom[(0, 0)]
+    def normal_matrices(sel: NDArray[np.bool_]) -> F64:
+        return np.stack([np.stack([mom[(pa + pb, qa + qb)][sel] for pb, qb in _MONOMIALS], -1)
+                         for pa, qa in _MONOMIALS], -2)
+
     # a partly measured window (a view's border, a lip or lid rim) may leave a coefficient
     # undetermined (a whole row missing): no fit there
-    part = ~full[ok]
-    if part.any():
-        ev = np.linalg.eigvalsh(A[part])
-        bad = np.flatnonzero(part)[ev[:, 0] <= 1e-4 * ev[:, -1]]
-        if len(bad):
-            keep = np.ones(len(A), dtype=bool)
-            keep[bad] = False
-            ok.flat[np.flatnonzero(ok)[bad]] = False
-            A = A[keep]
+    part = ok & ~full
+    A = normal_matrices(part)
+    if len(A):
+        ev = np.linalg.eigvalsh(A)
+        bad = ev[:, 0] <= 1e-4 * ev[:, -1]
+        ok.flat[np.flatnonzero(part)[bad]] = False
+        part.flat[np.flatnonzero(part)[bad]] = False
+        A = A[~bad]
     c = np.zeros(z.shape + (6,))
-    c[ok] = np.linalg.solve(A, rhs[ok][..., None])[..., 0]
+    c[part] = np.linalg.solve(A, rhs[part][..., None])[..., 0]
+    # every fully measured window has the same (bit-identical) matrix: one copy, broadcast to the
+    # batched solve, which still solves each pixel on its own (the same result as a stacked copy)
+    inner = ok & full
+    if inner.any():
+        k = int(np.flatnonzero(inner)[0])
+        A1 = np.array([[mom[(pa + pb, qa + qb)].flat[k] for pb, qb in _MONOMIALS] for pa, qa in _MONOMIALS])
+        c[inner] = np.linalg.solve(np.broadcast_to(A1, (int(inner.sum()), 6, 6)), rhs[inner][..., None])[..., 0]
     res2 = np.zeros(z.shape)
     res2[ok] = zz[ok] - np.einsum("ni,ni->n", c[ok], rhs[ok])
     c[..., 0] += zc
@@ -220,15 +256,17 @@ def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64, partial: boo
     out = np.zeros(len(u))
     wsum = np.zeros(len(u))
     good = np.ones(len(u), dtype=bool)
+    cflat, okflat = coef.reshape(-1, 6), ok.ravel()
     for du0 in (0, 1):
         for dv0 in (0, 1):
             uu, vv = np.clip(u0 + du0, 0, w - 1), np.clip(v0 + dv0, 0, h - 1)
             wgt = (1.0 - np.abs(u - uu)).clip(0, 1) * (1.0 - np.abs(v - vv)).clip(0, 1)
             x, y = u - uu, v - vv
-            c = coef[vv, uu]
-            okc = ok[vv, uu]
+            at = vv * w + uu
+            c = cflat[at].T  # (6, N): each coefficient contiguous
+            okc = okflat[at]
             wgt = np.where(okc, wgt, 0.0) if partial else wgt
-            out += wgt * (c[:, 0] + c[:, 1] * x + c[:, 2] * y + c[:, 3] * x * x + c[:, 4] * x * y + c[:, 5] * y * y)
+            out += wgt * (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y)
             wsum += wgt
             good &= okc
     if not partial:
