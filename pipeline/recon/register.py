@@ -190,36 +190,43 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
     """
     h, w = mesh.points.shape[:2]
     out: dict[str, F64] = {}
-    f_rgb = _focal_rgb(mesh.points) if jacobian is not None else None
-    for name, (u, v) in landmarks_rgb.items():
+    names = list(landmarks_rgb)
+    if not names:
+        return out
+    uv_rgb = np.array([landmarks_rgb[k] for k in names], dtype=np.float64).reshape(-1, 2)
+    for name, (u, v) in zip(names, uv_rgb, strict=True):
         if not (np.isfinite(u) and np.isfinite(v)) or u < -0.5 or v < -0.5 or u > 2 * w - 0.5 or v > 2 * h - 0.5:
             raise LandmarkError(f"view {view}: landmark {name} at RGB pixel ({u:.1f}, {v:.1f}) is outside the "
                                 f"{2 * w}×{2 * h} image; re-place it in `station session`")
-        uv = rgb_to_range_px(np.array([[u, v]]))
-        p, ok = sample_grid(mesh.points, uv)
-        c, _ = sample_grid(mesh.confidence[..., None], uv)
-        if not ok[0] and hole_fit_px > 0:
+    f_rgb = _focal_rgb(mesh.points) if jacobian is not None else None
+    n = len(names)
+    uv = rgb_to_range_px(uv_rgb)
+    # every landmark at once: its point, then ±0.5 range px (±1 RGB px) along u and v
+    steps = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
+    p_all, ok_all = sample_grid(mesh.points, np.concatenate([uv, (uv[:, None] + steps).reshape(-1, 2)]))
+    q_all, okq_all = p_all[n:].reshape(n, 4, 3), ok_all[n:].reshape(n, 4)
+    c_all = sample_grid(mesh.confidence[..., None], uv)[0][:, 0]
+    n_all, okn_all = sample_grid(mesh.normals, uv) if jacobian is not None else (None, None)
+    for i, name in enumerate(names):
+        p, ok, c = p_all[i], bool(ok_all[i]), float(c_all[i])
+        if not ok and hole_fit_px > 0:
             # over a small hole (dark brow, pupil): the depth of a quadratic fitted to the samples around
-            q = _depth_across_hole(mesh.points, uv[0], hole_fit_px)
+            q = _depth_across_hole(mesh.points, uv[i], hole_fit_px)
             if q is not None:
-                p, ok, c = q[None], np.array([True]), np.array([[min_confidence]])
-        if not ok[0] or c[0, 0] < min_confidence:
+                p, ok, c = q, True, float(min_confidence)
+        if not ok or c < min_confidence:
             if skipped is not None:
                 skipped.append(name)
             continue
-        out[name] = p[0]
+        out[name] = p
         if confidence is not None:
-            confidence[name] = float(c[0, 0])
-        if sensitivity is not None or jacobian is not None:
+            confidence[name] = c
+        if sensitivity is not None:
             # how far the point moves per RGB pixel of click error (±1 px); large on slopes seen obliquely
-            q, okq = sample_grid(mesh.points, uv + np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]]))
-            dq = np.linalg.norm(q[okq] - p[0], axis=1)
-            if sensitivity is not None:
-                sensitivity[name] = float(np.sqrt(np.mean(dq**2))) if okq.sum() >= 2 else np.inf
-        if jacobian is not None:
-            n, okn = sample_grid(mesh.normals, uv)
-            if okn[0] and f_rgb is not None:
-                jacobian[name] = click_jacobian(p[0], n[0], f_rgb)
+            dq = np.linalg.norm(q_all[i][okq_all[i]] - p, axis=1)
+            sensitivity[name] = float(np.sqrt(np.mean(dq**2))) if okq_all[i].sum() >= 2 else np.inf
+        if jacobian is not None and n_all is not None and okn_all is not None and okn_all[i] and f_rgb is not None:
+            jacobian[name] = click_jacobian(p, n_all[i], f_rgb)
     return out
 
 
