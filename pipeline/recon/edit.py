@@ -24,7 +24,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
-from pipeline.recon.merge import SphereGrid, grid_triangles, triangle_cosines
+from pipeline.recon.merge import SphereGrid, grid_triangles, triangle_areas, triangle_cosines
 
 F64 = NDArray[np.float64]
 
@@ -403,9 +403,7 @@ def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2:
     n, lab = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)),
                                   directed=False)
     tri_lab = lab[faces[:, 0]]
-    p = vertices[faces]
-    area = np.bincount(tri_lab, weights=0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1),
-                       minlength=n)
+    area = np.bincount(tri_lab, weights=triangle_areas(vertices, faces), minlength=n)
     keep_lab = area >= min_area_mm2
     keep_lab[int(np.argmax(area))] = True
     used = np.bincount(tri_lab, minlength=n) > 0

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 
@@ -118,11 +119,12 @@ def grid_camera(grid_phi0: float, grid_psi0: float, step: float) -> Intrinsics:
 
 
 def rasterize_on_grid(renderer: Renderer, vertices: F64, faces: NDArray[np.int64], values: F64,
-                      centre: F64, phi0: float, psi0: float, step: float, r_max: float
-                      ) -> tuple[F64, F64, NDArray[np.int32]]:
+                      centre: F64, phi0: float, psi0: float, step: float, r_max: float,
+                      sphere: tuple[F64, F64, F64] | None = None) -> tuple[F64, F64, NDArray[np.int32]]:
     """Resample a model-frame mesh onto the grid: radius, an interpolated per-vertex value in [0, 1]
-    and the triangle id per cell (−1 where not covered). The outermost surface wins a cell."""
-    phi, psi, r = to_sphere(vertices, centre)
+    and the triangle id per cell (−1 where not covered). The outermost surface wins a cell.
+    ``sphere``: the vertices' `to_sphere` about ``centre`` if already computed."""
+    phi, psi, r = to_sphere(vertices, centre) if sphere is None else sphere
     z = _Z0 + (r_max - r)
     warped = np.stack([phi * z, -psi * z, z], axis=1)
     K = grid_camera(phi0, psi0, step)
@@ -275,7 +277,8 @@ def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64, partial: boo
 
 
 def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri: NDArray[np.int32],
-                   centre: F64, phi0: float, psi0: float, step: float, config: MergeConfig) -> F64:
+                   centre: F64, phi0: float, psi0: float, step: float, config: MergeConfig,
+                   sphere: tuple[F64, F64, F64] | None = None) -> F64:
     """Move each covered cell's radius (linear resampling of ``mesh``) onto the view's local quadric.
 
     The cell's direction gives barycentric coordinates in its triangle (in the (φ, ψ) domain), hence
@@ -283,12 +286,13 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     the 3-D chord) has depth z in the scanner; the quadric's depth there differs by Δz along the
     scanner ray, a displacement D that moves the surface by n·D along its normal n and the cell's
     radius by n·D / (n·d) along the cell direction d (skipped where the surface is edge-on,
-    |n·d| < 0.2, or no fit exists; faded in over ``taper_cells`` from there, so it adds no step)."""
+    |n·d| < 0.2, or no fit exists; faded in over ``taper_cells`` from there, so it adds no step).
+    ``sphere``: `to_sphere` of the view's model-frame points (NaN → 0) about ``centre`` if already computed."""
     h, w = radius.shape
     H, W = mesh.points.shape[:2]
     pts = np.nan_to_num(mesh.points.reshape(-1, 3))
     R = T_model_from_scanner[:3, :3]
-    phi, psi, _ = to_sphere(apply(T_model_from_scanner, pts), centre)
+    phi, psi, _ = to_sphere(apply(T_model_from_scanner, pts), centre) if sphere is None else sphere
     cells = np.flatnonzero(tri.ravel() >= 0)
     f = mesh.faces[tri.ravel()[cells]]
     row, col = np.divmod(cells, w)
@@ -317,10 +321,21 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     # fade the correction in from every cell that has none (no fit, edge-on, not covered): no step
     has = np.zeros(h * w, dtype=bool)
     has[cells] = good & ~edge_on
-    fade = np.clip(ndimage.distance_transform_edt(has.reshape(h, w)).ravel()[cells] / config.taper_cells, 0.0, 1.0)
+    fade = np.clip(_distance_to_false(has.reshape(h, w)).ravel()[cells] / config.taper_cells, 0.0, 1.0)
     out = radius.copy()
     out.ravel()[cells] += fade * np.clip(corr, -config.max_correction_mm, config.max_correction_mm)
     return out
+
+
+def _distance_to_false(mask: NDArray[np.bool_]) -> F64:
+    """ndimage.distance_transform_edt of ``mask`` (cells), computed over its True cells' bounding box
+    and a one-cell margin (all False, so every True cell's nearest False one lies within it)."""
+    dist = np.zeros(mask.shape)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows):
+        box = (slice(max(int(rows[0]) - 1, 0), int(rows[-1]) + 2), slice(max(int(cols[0]) - 1, 0), int(cols[-1]) + 2))
+        dist[box] = ndimage.distance_transform_edt(mask[box])
+    return dist
 
 
 def grid_frame(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: MergeConfig
@@ -369,10 +384,11 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
             # confidence × inverse noise variance, scaled into [0, 1] for the 8-bit colour channel
             wv = m.confidence * (inverse_variance(m.noise_mm) if config.noise_weighting else 1.0)
             wv = wv / max(float(np.max(wv)), 1e-12) if config.noise_weighting else wv
+            sphere = to_sphere(verts, centre)
             rad, wt, tri = rasterize_on_grid(renderer, verts, m.faces, wv.ravel(), centre, phi0, psi0,
-                                             step, r_max)
+                                             step, r_max, sphere)
             if config.resample == "quadric":
-                rad = quadric_radius(m, poses[v], rad, tri, centre, phi0, psi0, step, config)
+                rad = quadric_radius(m, poses[v], rad, tri, centre, phi0, psi0, step, config, sphere)
             elif config.resample != "linear":
                 raise ValueError(f"merge resample must be quadric or linear, got {config.resample!r}")
             ok = (tri >= 0) & (wt > config.min_weight)
@@ -442,8 +458,35 @@ def grid_triangles(valid: NDArray[np.bool_]) -> NDArray[np.int64]:
 
 def triangle_cosines(points: F64, tris: NDArray[np.int64], centre: F64) -> F64:
     """Cosine (M,) between each triangle's normal (points (N, 3) mm, tris (M, 3)) and the radial
-    direction from ``centre`` through its centroid: 1 facing straight out, ≤ 0 facing the centre."""
-    pa, pb, pc = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
-    n = np.cross(pb - pa, pc - pa)
-    radial = (pa + pb + pc) / 3.0 - centre
-    return np.asarray(np.sum(n * radial, 1) / (np.linalg.norm(n, axis=1) * np.linalg.norm(radial, axis=1) + 1e-300))
+    direction from ``centre`` (mm) through its centroid: 1 facing straight out, ≤ 0 facing the centre."""
+    return _triangle_terms(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tris, dtype=np.int64),
+                           np.ascontiguousarray(centre, dtype=np.float64))[0]
+
+
+def triangle_areas(points: F64, tris: NDArray[np.int64]) -> F64:
+    """Area (M,) mm² of each triangle (points (N, 3) mm, tris (M, 3))."""
+    return 0.5 * _triangle_terms(np.ascontiguousarray(points, dtype=np.float64),
+                                 np.ascontiguousarray(tris, dtype=np.int64), np.zeros(3))[1]
+
+
+@njit(cache=True, nogil=True)
+def _triangle_terms(points: F64, tris: NDArray[np.int64], centre: F64) -> tuple[F64, F64]:
+    """Per triangle (a, b, c): n = (b − a) × (c − a); the cosine of n with the centroid's radial
+    direction and |n|. The same operations in the same order as NumPy's cross, sum and norm (so
+    the same numbers), without their (M, 3) temporaries."""
+    m = tris.shape[0]
+    cos = np.empty(m)
+    nn = np.empty(m)
+    for k in range(m):
+        a, b, c = tris[k, 0], tris[k, 1], tris[k, 2]
+        a0, a1, a2 = points[b, 0] - points[a, 0], points[b, 1] - points[a, 1], points[b, 2] - points[a, 2]
+        b0, b1, b2 = points[c, 0] - points[a, 0], points[c, 1] - points[a, 1], points[c, 2] - points[a, 2]
+        n0 = a1 * b2 - a2 * b1
+        n1 = a2 * b0 - a0 * b2
+        n2 = a0 * b1 - a1 * b0
+        r0 = (points[a, 0] + points[b, 0] + points[c, 0]) / 3.0 - centre[0]
+        r1 = (points[a, 1] + points[b, 1] + points[c, 1]) / 3.0 - centre[1]
+        r2 = (points[a, 2] + points[b, 2] + points[c, 2]) / 3.0 - centre[2]
+        nn[k] = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        cos[k] = (n0 * r0 + n1 * r1 + n2 * r2) / (nn[k] * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) + 1e-300)
+    return cos, nn
