@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
@@ -126,10 +127,11 @@ def rim_quadrics(radius: F64, unknown: NDArray[np.bool_], soft_radius: F64 | Non
         return np.stack([np.ones(len(a)), a, b, a * a, a * b, b * b], axis=1)
 
     t, o, y = terms(fit), owner[fit], vals[fit]
-    ata = np.zeros((n + 1, 6, 6))
-    np.add.at(ata, o, t[:, :, None] * t[:, None, :])
-    aty = np.zeros((n + 1, 6))
-    np.add.at(aty, o, t * y[:, None])
+    # per-region sums by bincount: the same sequential order as np.add.at, so the same sums
+    tt = (t[:, :, None] * t[:, None, :]).reshape(-1, 36)
+    ata = np.stack([np.bincount(o, weights=tt[:, i], minlength=n + 1) for i in range(36)], axis=1).reshape(-1, 6, 6)
+    ty = t * y[:, None]
+    aty = np.stack([np.bincount(o, weights=ty[:, i], minlength=n + 1) for i in range(6)], axis=1)
     ok = cnt >= 12
     ok[0] = False
     # a relative ridge on each coefficient keeps a degenerate window (a one-cell-wide rim) solvable
@@ -341,11 +343,30 @@ def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArr
 
 def area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
     """(N, 3) per vertex, the sum of its triangles' area-weighted normals (mm², not unit length)."""
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    # one bincount per coordinate over the corners in the order np.add.at took them: the same sums
-    idx = faces.T.ravel()
-    w = np.concatenate([fn, fn, fn])
-    return np.stack([np.bincount(idx, weights=w[:, k], minlength=len(vertices)) for k in range(3)], axis=1)
+    return _area_normals(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
+    """`area_normals`: NumPy's cross product, then the sums in np.add.at's order (corner 0 of every
+    face, then corner 1, then 2), so the same numbers."""
+    m = faces.shape[0]
+    fn = np.empty((m, 3))
+    for i in range(m):
+        a, b, c = faces[i, 0], faces[i, 1], faces[i, 2]
+        a0, a1, a2 = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1], vertices[b, 2] - vertices[a, 2]
+        b0, b1, b2 = vertices[c, 0] - vertices[a, 0], vertices[c, 1] - vertices[a, 1], vertices[c, 2] - vertices[a, 2]
+        fn[i, 0] = a1 * b2 - a2 * b1
+        fn[i, 1] = a2 * b0 - a0 * b2
+        fn[i, 2] = a0 * b1 - a1 * b0
+    vn = np.zeros(vertices.shape)
+    for k in range(3):
+        for i in range(m):
+            v = faces[i, k]
+            vn[v, 0] += fn[i, 0]
+            vn[v, 1] += fn[i, 1]
+            vn[v, 2] += fn[i, 2]
+    return vn
 
 
 def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None,

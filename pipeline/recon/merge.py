@@ -19,6 +19,7 @@ holds them softly to their fused radius (``SphereGrid.weak_radius``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,12 +97,23 @@ class SphereGrid:
         return P, S
 
     def directions(self) -> F64:
-        P, S = self.angles()
-        return np.stack([np.cos(S) * np.sin(P), np.sin(S), np.cos(S) * np.cos(P)], axis=-1)
+        """(H, W, 3) unit directions (read-only: shared by the grids of one frame)."""
+        return _grid_directions(self.phi0, self.psi0, self.step, *self.shape)
 
     def points(self) -> F64:
         """(H, W, 3) model-frame points, NaN where no radius."""
         return self.centre + self.radius[..., None] * self.directions()
+
+
+@functools.lru_cache(maxsize=2)
+def _grid_directions(phi0: float, psi0: float, step: float, h: int, w: int) -> F64:
+    """`SphereGrid.directions`, made once per grid frame (the merge's, edit's and mesh's grids share it)."""
+    phi = phi0 + step * np.arange(w)
+    psi = psi0 - step * np.arange(h)
+    P, S = np.meshgrid(phi, psi)
+    d = np.stack([np.cos(S) * np.sin(P), np.sin(S), np.cos(S) * np.cos(P)], axis=-1)
+    d.flags.writeable = False
+    return d
 
 
 def to_sphere(points: F64, centre: F64) -> tuple[F64, F64, F64]:
