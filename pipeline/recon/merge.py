@@ -265,27 +265,44 @@ def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64, partial: boo
     evaluated at (u, v), blended bilinearly (a partition of unity, so the result is continuous).
     Returns the depth and where all four fits exist; with ``partial``, where the pixels with a fit
     hold at least half the bilinear weight (their weights renormalised: next to a missing sample)."""
-    h, w = ok.shape
-    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    out = np.zeros(len(u))
-    wsum = np.zeros(len(u))
-    good = np.ones(len(u), dtype=bool)
-    cflat, okflat = coef.reshape(-1, 6), ok.ravel()
-    for du0 in (0, 1):
-        for dv0 in (0, 1):
-            uu, vv = np.clip(u0 + du0, 0, w - 1), np.clip(v0 + dv0, 0, h - 1)
-            wgt = (1.0 - np.abs(u - uu)).clip(0, 1) * (1.0 - np.abs(v - vv)).clip(0, 1)
-            x, y = u - uu, v - vv
-            at = vv * w + uu
-            c = cflat[at].T  # (6, N): each coefficient contiguous
-            okc = okflat[at]
-            wgt = np.where(okc, wgt, 0.0) if partial else wgt
-            out += wgt * (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y)
-            wsum += wgt
-            good &= okc
-    if not partial:
-        return out, good
-    return out / np.maximum(wsum, 1e-12), wsum >= 0.5
+    depth, flag = _eval_quadrics(np.ascontiguousarray(coef, dtype=np.float64).reshape(-1, 6),
+                                 np.ascontiguousarray(ok).ravel(), ok.shape[0], ok.shape[1],
+                                 np.ascontiguousarray(u, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64),
+                                 partial)
+    return depth, flag
+
+
+@njit(cache=True, nogil=True)
+def _eval_quadrics(coef: F64, ok: NDArray[np.bool_], h: int, w: int, u: F64, v: F64, partial: bool
+                   ) -> tuple[F64, NDArray[np.bool_]]:
+    """`eval_quadrics` on flat (H·W, 6) coefficients; corners in the order (0, 0), (0, 1), (1, 0),
+    (1, 1) of (Δu, Δv) and each polynomial summed term by term left to right, as the NumPy form
+    did (the same numbers, tests/test_recon_kernels.py)."""
+    n = len(u)
+    out = np.empty(n)
+    flag = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        u0, v0 = int(np.floor(u[i])), int(np.floor(v[i]))
+        acc, wsum, good = 0.0, 0.0, True
+        for du0 in range(2):
+            for dv0 in range(2):
+                uu, vv = min(max(u0 + du0, 0), w - 1), min(max(v0 + dv0, 0), h - 1)
+                x, y = u[i] - uu, v[i] - vv
+                wgt = min(max(1.0 - abs(x), 0.0), 1.0) * min(max(1.0 - abs(y), 0.0), 1.0)
+                at = vv * w + uu
+                if partial and not ok[at]:
+                    wgt = 0.0
+                c = coef[at]
+                acc += wgt * (c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y)
+                wsum += wgt
+                good &= ok[at]
+        if partial:
+            out[i] = acc / max(wsum, 1e-12)
+            flag[i] = wsum >= 0.5
+        else:
+            out[i] = acc
+            flag[i] = good
+    return out, flag
 
 
 def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri: NDArray[np.int32],
