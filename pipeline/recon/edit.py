@@ -155,7 +155,7 @@ def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_
     out = np.zeros((h, w), dtype=bool)
     if min_fall <= 0:
         return out
-    lab, _ = ndimage.label(unknown)
+    lab, n_lab = ndimage.label(unknown)
     small = unknown & (np.bincount(lab.ravel())[lab] <= max_cells)
     for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
         # cell c, its neighbour c + d in the region, c − d behind it (the grid's outer ring is never a rim)
@@ -164,14 +164,25 @@ def occluding_rim(radius: F64, unknown: NDArray[np.bool_], min_fall: float, max_
         behind = (slice(1 - dv, h - 1 - dv), slice(1 - du, w - 1 - du))
         fall = radius[behind] - radius[c]
         out[c] |= known[c] & small[ahead] & np.isfinite(fall) & (fall > min_fall)
-    cross = ndimage.generate_binary_structure(2, 1)
+    # every region's rim (the known cells 4-adjacent to it) as sorted (region, cell) keys, at once
+    keys = []
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        src = (slice(max(dv, 0), h + min(dv, 0)), slice(max(du, 0), w + min(du, 0)))
+        dst = (slice(max(-dv, 0), h + min(-dv, 0)), slice(max(-du, 0), w + min(-du, 0)))
+        i, j = np.nonzero((lab[src] > 0) & known[dst])
+        keys.append(lab[src][i, j].astype(np.int64) * (h * w) + (i + max(-dv, 0)) * w + (j + max(-du, 0)))
+    key = np.sort(np.concatenate(keys))
+    key = key[np.append(True, key[1:] != key[:-1])]
+    region, cell = np.divmod(key, h * w)
+    bounds = np.searchsorted(region, np.arange(1, n_lab + 2))
+    flat = out.ravel()
+    # in label order, as each region's decision sees the rims earlier regions gave back
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):
         if sl is None or not small[sl].any():
             continue
-        win = tuple(slice(max(x.start - 1, 0), x.stop + 1) for x in sl)
-        rim = ndimage.binary_dilation(lab[win] == k, structure=cross) & known[win]
-        if out[win][rim].sum() > max_share * rim.sum():
-            out[win] &= ~rim
+        rim = cell[bounds[k - 1]:bounds[k]]
+        if flat[rim].sum() > max_share * len(rim):
+            flat[rim] = False
     return out
 
 
@@ -376,10 +387,10 @@ def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None,
     such a vertex by the edge that turns least counter-clockwise (about the surface normal,
     ``normals`` or `area_normals`) from the edge it came by, so each loop keeps to one hole; without,
     by the first edge found."""
-    bnd = boundary_edges(faces)
+    bnd = boundary_edges(faces).tolist()  # Python ints: the walk below is scalar code
     nxt: dict[int, list[int]] = {}
     for a, b in bnd:
-        nxt.setdefault(int(a), []).append(int(b))
+        nxt.setdefault(a, []).append(b)
     vn = None if vertices is None else normals if normals is not None else area_normals(vertices, faces)
 
     def turn(u: int, v: int, w: int) -> float:
@@ -393,7 +404,7 @@ def boundary_loops(faces: NDArray[np.int64], vertices: F64 | None = None,
     used: set[tuple[int, int]] = set()
     loops: list[NDArray[np.int64]] = []
     for a0, b0 in bnd:
-        e0 = (int(a0), int(b0))
+        e0 = (a0, b0)
         if e0 in used:
             continue
         loop = [e0[0]]
