@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.recon.edit import area_normals
-from pipeline.recon.merge import eval_quadrics, triangle_areas, triangle_cosines
+from pipeline.recon.merge import _range_coordinates, eval_quadrics, triangle_areas, triangle_cosines
 
 RNG = np.random.default_rng(7)
 POINTS = RNG.normal(size=(500, 3)) * 40.0 + np.array([0.0, 0.0, 120.0])
@@ -59,3 +59,25 @@ def test_eval_quadrics_equals_numpy() -> None:
     for partial in (False, True):
         got, want = eval_quadrics(coef, ok, u, v, partial), numpy_eval_quadrics(coef, ok, u, v, partial)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
+def test_range_coordinates_equal_numpy() -> None:
+    w, W, phi0, psi0, step = 50, 20, -0.6, 0.5, 0.02
+    phi, psi = RNG.uniform(-0.6, 0.4, 400), RNG.uniform(-0.3, 0.5, 400)
+    faces = RNG.integers(0, 400, size=(2000, 3))
+    faces[:10, 2] = faces[:10, 1]  # degenerate triangles
+    cells = RNG.integers(0, 40 * w, 2000)
+    row, col = np.divmod(cells, w)
+    P, S = phi0 + col * step, psi0 - row * step
+    f = faces
+    x1, y1 = phi[f[:, 1]] - phi[f[:, 0]], psi[f[:, 1]] - psi[f[:, 0]]
+    x2, y2 = phi[f[:, 2]] - phi[f[:, 0]], psi[f[:, 2]] - psi[f[:, 0]]
+    px, py = P - phi[f[:, 0]], S - psi[f[:, 0]]
+    det = x1 * y2 - x2 * y1
+    det = np.where(np.abs(det) > 1e-18, det, 1e-18)
+    b1, b2 = (px * y2 - x2 * py) / det, (x1 * py - px * y1) / det
+    B = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+    fv, fu = np.divmod(f, W)
+    u, v, inside = _range_coordinates(phi, psi, faces, cells, w, W, phi0, psi0, step)
+    assert np.array_equal(u, np.sum(B * fu, 1)) and np.array_equal(v, np.sum(B * fv, 1))
+    assert np.array_equal(inside, np.all((B > -0.05) & (B < 1.05), axis=1))

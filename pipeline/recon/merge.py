@@ -324,23 +324,14 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     phi, psi, _ = to_sphere(apply(T_model_from_scanner, pts), centre) if sphere is None else sphere
     cells = np.flatnonzero(tri.ravel() >= 0)
     f = mesh.faces[tri.ravel()[cells]]
-    row, col = np.divmod(cells, w)
-    P, S = phi0 + col * step, psi0 - row * step
-    x1, y1 = phi[f[:, 1]] - phi[f[:, 0]], psi[f[:, 1]] - psi[f[:, 0]]
-    x2, y2 = phi[f[:, 2]] - phi[f[:, 0]], psi[f[:, 2]] - psi[f[:, 0]]
-    px, py = P - phi[f[:, 0]], S - psi[f[:, 0]]
-    det = x1 * y2 - x2 * y1
-    det = np.where(np.abs(det) > 1e-18, det, 1e-18)
-    b1, b2 = (px * y2 - x2 * py) / det, (x1 * py - px * y1) / det
-    B = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
-    fv, fu = np.divmod(f, W)
-    u, v = np.sum(B * fu, 1), np.sum(B * fv, 1)
-    d = np.stack([np.cos(S) * np.sin(P), np.sin(S), np.cos(S) * np.cos(P)], axis=1)
+    u, v, inside = _range_coordinates(np.ascontiguousarray(phi), np.ascontiguousarray(psi),
+                                      np.ascontiguousarray(f, dtype=np.int64), cells, w, W, phi0, psi0, step)
+    d = _grid_directions(phi0, psi0, step, h, w).reshape(-1, 3)[cells]
     p_s = apply(invert(T_model_from_scanner), centre + radius.ravel()[cells, None] * d)
     z_s = np.where(p_s[:, 2] > 0, p_s[:, 2], 1.0)
     coef, ok = adaptive_quadrics(mesh.points[..., 2], config)
     z_q, good = eval_quadrics(coef, ok, u, v, config.eval_partial)
-    good &= np.all((B > -0.05) & (B < 1.05), axis=1)  # a degenerate triangle in (φ, ψ): no correction
+    good &= inside
     D = (p_s / z_s[:, None] * np.where(good, z_q - z_s, 0.0)[:, None]) @ R.T
     near = np.rint(v).astype(np.int64).clip(0, H - 1) * W + np.rint(u).astype(np.int64).clip(0, W - 1)
     n = np.nan_to_num(mesh.normals.reshape(-1, 3)[near]) @ R.T
@@ -354,6 +345,36 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     out = radius.copy()
     out.ravel()[cells] += fade * np.clip(corr, -config.max_correction_mm, config.max_correction_mm)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _range_coordinates(phi: F64, psi: F64, faces: NDArray[np.int64], cells: NDArray[np.int64], w: int, W: int,
+                       phi0: float, psi0: float, step: float) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """Per covered cell (flat index in a grid ``w`` wide) and its triangle (vertex indices into a range
+    image ``W`` wide, with their directions φ, ψ rad): the barycentric coordinates of the cell's
+    direction in the triangle, in the (φ, ψ) domain, hence its range-pixel coordinates (u, v); and
+    whether all three coordinates lie in (−0.05, 1.05) (not so in a triangle degenerate in (φ, ψ): no
+    correction there). The operations and their order are those of the NumPy form this replaced."""
+    n = len(cells)
+    u = np.empty(n)
+    v = np.empty(n)
+    inside = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        row, col = cells[i] // w, cells[i] % w
+        P, S = phi0 + col * step, psi0 - row * step
+        f0, f1, f2 = faces[i, 0], faces[i, 1], faces[i, 2]
+        x1, y1 = phi[f1] - phi[f0], psi[f1] - psi[f0]
+        x2, y2 = phi[f2] - phi[f0], psi[f2] - psi[f0]
+        px, py = P - phi[f0], S - psi[f0]
+        det = x1 * y2 - x2 * y1
+        if not abs(det) > 1e-18:
+            det = 1e-18
+        b1, b2 = (px * y2 - x2 * py) / det, (x1 * py - px * y1) / det
+        b0 = 1.0 - b1 - b2
+        u[i] = b0 * (f0 % W) + b1 * (f1 % W) + b2 * (f2 % W)
+        v[i] = b0 * (f0 // W) + b1 * (f1 // W) + b2 * (f2 // W)
+        inside[i] = -0.05 < b0 < 1.05 and -0.05 < b1 < 1.05 and -0.05 < b2 < 1.05
+    return u, v, inside
 
 
 def _distance_to_false(mask: NDArray[np.bool_]) -> F64:
