@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.recon.edit import area_normals
+from pipeline.recon.edit import area_normals, boundary_edges
 from pipeline.recon.merge import _range_coordinates, eval_quadrics, triangle_areas, triangle_cosines
 
 RNG = np.random.default_rng(7)
@@ -81,3 +81,12 @@ def test_range_coordinates_equal_numpy() -> None:
     u, v, inside = _range_coordinates(phi, psi, faces, cells, w, W, phi0, psi0, step)
     assert np.array_equal(u, np.sum(B * fu, 1)) and np.array_equal(v, np.sum(B * fv, 1))
     assert np.array_equal(inside, np.all((B > -0.05) & (B < 1.05), axis=1))
+
+
+def test_boundary_edges_equal_numpy() -> None:
+    for faces in (TRIS, TRIS[:1], np.zeros((0, 3), dtype=np.int64)):
+        e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+        n = int(e.max()) + 1 if len(e) else 1
+        key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+        _, idx, counts = np.unique(key, return_index=True, return_counts=True)
+        assert np.array_equal(boundary_edges(faces), e[np.sort(idx[counts == 1])])

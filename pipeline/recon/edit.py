@@ -326,9 +326,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
 
 def boundary_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
     """Edges (K, 2) used by exactly one triangle, in their faces' direction."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
-    n = int(e.max()) + 1 if len(e) else 1
-    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    e, key = _edge_keys(np.ascontiguousarray(faces, dtype=np.int64))
     order = np.argsort(key, kind="stable")
     ks = key[order]
     first = np.ones(len(ks), dtype=bool)
@@ -337,6 +335,23 @@ def boundary_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
     counts = np.diff(np.append(start, len(ks)))
     single = order[start[counts == 1]]
     return e[np.sort(single)]
+
+
+@njit(cache=True, nogil=True)
+def _edge_keys(faces: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Every face's edges (3M, 2): all (v0, v1), then all (v1, v2), then all (v2, v0); and each edge's
+    direction-free key min·n + max (n = the largest vertex index + 1)."""
+    m = faces.shape[0]
+    e = np.empty((3 * m, 2), dtype=np.int64)
+    for k in range(3):
+        for i in range(m):
+            e[k * m + i, 0] = faces[i, k]
+            e[k * m + i, 1] = faces[i, (k + 1) % 3]
+    n = e.max() + 1 if m else 1
+    key = np.empty(3 * m, dtype=np.int64)
+    for i in range(3 * m):
+        key[i] = min(e[i, 0], e[i, 1]) * n + max(e[i, 0], e[i, 1])
+    return e, key
 
 
 def boundary_components(faces: NDArray[np.int64], n_vertices: int) -> list[NDArray[np.int64]]:
@@ -441,7 +456,12 @@ def drop_small_components(vertices: F64, faces: NDArray[np.int64], min_area_mm2:
     used = np.bincount(tri_lab, minlength=n) > 0
     keep_f = keep_lab[tri_lab]
     mask = np.zeros(nv, dtype=bool)
-    mask[faces[keep_f]] = True
+    if keep_f.all():
+        mask[faces] = True
+        if mask.all():  # nothing dropped (the usual case): no remapping
+            return vertices.copy(), faces.astype(np.int64), np.arange(nv, dtype=np.int64), int((used & ~keep_lab).sum())
+    else:
+        mask[faces[keep_f]] = True
     kept_v = np.flatnonzero(mask)
     remap = np.full(nv, -1, dtype=np.int64)
     remap[kept_v] = np.arange(len(kept_v))
