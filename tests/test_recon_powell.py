@@ -8,11 +8,8 @@ scalar weights, with and without the turntable prior.
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
-from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import apply, homogeneous
@@ -25,6 +22,7 @@ from pipeline.recon.register import (
     rotvec_T,
     turntable_prior,
 )
+from tests.powell_reference import scipy_powell_landmarks
 
 ROT_TOL_RAD = 1e-7
 MM_TOL = 1e-6
@@ -57,19 +55,9 @@ def _landmark_set(seed: int, anisotropic: bool) -> tuple[np.ndarray, np.ndarray,
 
 def _scipy_powell(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None,
                   prior: np.ndarray | None) -> tuple[np.ndarray, bool]:
-    """The former implementation: scipy's Powell, two starts, on the same compiled energy."""
-    c = src.mean(0)
-    wt = np.ones(len(src)) if w is None else w
-    W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
-    args = (np.ascontiguousarray(src - c), c, np.ascontiguousarray(dst), np.ascontiguousarray(W),
-            np.zeros(6) if prior is None else prior)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        r1 = minimize(landmark_energy, np.zeros(6), args=args, method="Powell",
-                      options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
-        r2 = minimize(landmark_energy, r1.x, args=args, method="Powell",
-                      options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
-    return rotvec_T(r2.x, c), bool(r1.success and r2.success)
+    """The former implementation (tests/powell_reference.py): M and whether it converged."""
+    M, info = scipy_powell_landmarks(src, dst, w, prior)
+    return M, bool(info["converged"])
 
 
 def _differences(M: np.ndarray, N: np.ndarray, c: np.ndarray) -> tuple[float, float]:

@@ -252,6 +252,21 @@ def rotation_angle_deg(R: F64) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def landmark_energy_args(src: F64, dst: F64, w: F64 | None = None, prior: F64 | None = None
+                         ) -> tuple[F64, tuple[F64, F64, F64, F64, F64]]:
+    """The landmarks' centroid and the trailing arguments of ``landmark_energy(x, *args)`` (see
+    :func:`powell_landmarks`): src about the centroid, the centroid, dst, the (N, 3, 3) weights and
+    the prior; x then holds the rotation vector about the centroid (rad) and the translation (mm)."""
+    centre = src.mean(0)
+    wt = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    # (N,) scalar weights, or (N, 3, 3) inverse covariances (Mahalanobis form of Eq. 1)
+    W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
+    pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
+    # apply(rotvec_T(x, centre), src) − dst = R (src − centre) + centre + t − dst
+    return centre, (np.ascontiguousarray(src - centre), centre, np.ascontiguousarray(dst, dtype=np.float64),
+                    np.ascontiguousarray(W, dtype=np.float64), pr)
+
+
 def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
                      prior: F64 | None = None) -> tuple[F64, dict[str, float]]:
     """Minimise Eq. 1, E = Σ wᵢ‖M·uᵢ − u′ᵢ‖², over M (Eq. 2–3) with Powell's conjugate directions
@@ -259,15 +274,7 @@ def powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
     E = Σ rᵢᵀ Wᵢ rᵢ with rᵢ = M·uᵢ − u′ᵢ (Wᵢ = inverse covariance of rᵢ). ``prior`` (6,): inverse
     variances of M's rotation vector (rad⁻², about the landmarks' centroid) and translation (mm⁻²),
     adding Σ priorⱼ xⱼ² (a Gaussian prior centred on M = I, i.e. on the turntable pose)."""
-    centre = src.mean(0)
-    wt = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
-    # (N,) scalar weights, or (N, 3, 3) inverse covariances (Mahalanobis form of Eq. 1)
-    W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
-    pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
-
-    # apply(rotvec_T(x, centre), src) − dst = R (src − centre) + centre + t − dst
-    args = (np.ascontiguousarray(src - centre), centre, np.ascontiguousarray(dst, dtype=np.float64),
-            np.ascontiguousarray(W, dtype=np.float64), pr)
+    centre, args = landmark_energy_args(src, dst, w, prior)
     # compiled (pipeline.recon.powell): xtol is the line minima's own precision, 1e-6 / 1e-8 being
     # what scipy's Powell used with its xtol 1e-8 / 1e-10 (it hands its Brent 100 × xtol)
     x1, _, n1, ok1 = powell_landmark_energy(np.zeros(6), *args, 1e-6, 1e-12, 20000)

@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from reconstructed import registration_inputs  # the script's folder is on sys.path
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import T_scanner_from_model, invert
+from pipeline.geometry import invert
 from pipeline.recon import evaluate as ev
-from pipeline.recon.rangemesh import range_to_mesh
 from pipeline.recon.register import (
     RegistrationConfig,
     icp_joint,
@@ -37,8 +37,7 @@ from pipeline.recon.register import (
     prepare_icp_view,
     register_landmarks,
 )
-from pipeline.recon.run import ReconConfig, load_views
-from pipeline.recon.spikes import remove_spikes
+from pipeline.recon.run import ReconConfig
 from pipeline.session_format import read_session
 from simulator.head import sample_identity
 from simulator.sessions import write_simulated_session
@@ -90,15 +89,10 @@ def subject(root: Path, seed: int, clean: bool, identity_seed: int | None = None
     ident = None if identity_seed is None else sample_identity(identity_seed)
     truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.0 if clean else 0.1, spikes=not clean,
                                     landmark_noise_px=1.0, wrinkle_depth_mm=0.3, identity=ident)
-    s = read_session(root)
     cfg = ReconConfig()
-    views = load_views(s, cfg)
-    K, cal = s.calibration.range_intrinsics, s.calibration
-    meshes = {v.name: remove_spikes(range_to_mesh(v.range_mm, K, cfg.range_mesh), cfg.range_mesh, cfg.spikes).mesh
-              for v in views}
-    T0 = {v.name: invert(T_scanner_from_model(v.angle_deg, np.asarray(cal.axis_point_mm),
-                                                np.asarray(cal.axis_direction))) for v in views}
-    T_lm = register_landmarks(meshes, {v.name: v.landmarks for v in views}, T0, cfg.registration)[0]
+    inp = registration_inputs(read_session(root), cfg)
+    meshes, K = inp.meshes, inp.K
+    T_lm = register_landmarks(meshes, inp.landmarks, inp.T0, cfg.registration)[0]
     Tt = {vid.rsplit("-", 1)[0]: invert(v.T_scanner_from_head) for vid, v in truth.views.items()}
     out: dict[str, Any] = {}
     for name, rc in VARIANTS.items():

@@ -23,44 +23,26 @@ import subprocess
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
-from pipeline.geometry import apply
-from pipeline.recon import register as reg
-from pipeline.recon.powell import landmark_energy
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from reconstructed import registration_inputs  # noqa: E402
+
+from pipeline.geometry import apply  # noqa: E402
+from pipeline.recon import register as reg  # noqa: E402
+from tests.powell_reference import scipy_powell_landmarks  # noqa: E402
 
 F64 = np.ndarray
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parent.parent
-
-
-def scipy_powell_landmarks(src: F64, dst: F64, w: F64 | None = None,
-                           prior: F64 | None = None) -> tuple[F64, dict[str, float]]:
-    """The former `powell_landmarks`: scipy.optimize.minimize(method="Powell"), two starts."""
-    centre = src.mean(0)
-    wt = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
-    W = wt[:, None, None] * np.eye(3) if wt.ndim == 1 else wt
-    pr = np.zeros(6) if prior is None else np.asarray(prior, dtype=np.float64)
-    args = (np.ascontiguousarray(src - centre), centre, np.ascontiguousarray(dst, dtype=np.float64),
-            np.ascontiguousarray(W, dtype=np.float64), pr)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        res = minimize(landmark_energy, np.zeros(6), args=args, method="Powell",
-                       options={"xtol": 1e-8, "ftol": 1e-12, "maxfev": 20000})
-        res2 = minimize(landmark_energy, res.x, args=args, method="Powell",
-                        options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000})
-    return reg.rotvec_T(res2.x, centre), {"energy_mm2": float(res2.fun), "evaluations": int(res.nfev + res2.nfev),
-                                          "converged": bool(res.success and res2.success)}
 
 
 IMPLEMENTATIONS = {"compiled": reg.powell_landmarks, "scipy": scipy_powell_landmarks}
 
-# a fresh interpreter's first calls; argv: implementation, the .npz of one landmark set, this folder.
+# a fresh interpreter's first calls (run in the repository); argv: implementation, the .npz of one landmark set.
 # numba starts up (≈ 0.2 s) on the first dispatch of any kernel in a process: timed apart, on
 # rotvec_matrix, as registration's other kernel would pay it anyway
 FIRST_CALL = """
@@ -70,8 +52,7 @@ import numpy as np
 from pipeline.recon import register
 t1 = time.perf_counter()
 if sys.argv[1] == "scipy":
-    sys.path.insert(0, sys.argv[3])
-    from bench_powell import scipy_powell_landmarks as f
+    from tests.powell_reference import scipy_powell_landmarks as f
 else:
     f = register.powell_landmarks
 t2 = time.perf_counter()
@@ -91,18 +72,17 @@ print(json.dumps({"import_register_s": t1 - t0, "import_scipy_optimize_s": t2 - 
                   "scipy_optimize_loaded_by_recon_run": "scipy.optimize" in sys.modules}))
 """
 
-# `station reprocess`, the former implementation patched in with argv[1] "scipy"; argv[2]: this folder,
-# then the CLI's. At exit, whether the command's process imported scipy.optimize (stderr's last line)
+# `station reprocess`, the former implementation patched in with argv[1] "scipy"; then the CLI's
+# arguments. At exit, whether the command's process imported scipy.optimize (stderr's last line)
 COMMAND = """
 import atexit, sys
 atexit.register(lambda: print("scipy.optimize" in sys.modules, file=sys.stderr))
 if sys.argv[1] == "scipy":
-    sys.path.insert(0, sys.argv[2])
-    from bench_powell import scipy_powell_landmarks
+    from tests.powell_reference import scipy_powell_landmarks
     from pipeline.recon import register
     register.powell_landmarks = scipy_powell_landmarks
 from station.cli import main
-sys.exit(main(sys.argv[3:]))
+sys.exit(main(sys.argv[2:]))
 """
 
 
@@ -115,24 +95,14 @@ def rotation_rad(A: F64, B: F64) -> float:
 
 def session_inputs(root: Path, seed: int) -> dict[str, Any]:
     """Stages 1–2 of a simulated session, as the pipeline runs them."""
-    from pipeline.geometry import T_scanner_from_model, invert
-    from pipeline.recon.rangemesh import range_to_mesh
-    from pipeline.recon.run import ReconConfig, load_views
-    from pipeline.recon.spikes import remove_spikes
+    from pipeline.recon.run import ReconConfig
     from pipeline.session_format import read_session
     from simulator.sessions import write_simulated_session
 
     write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
-    s = read_session(root)
     cfg = ReconConfig()
-    views = load_views(s, cfg)
-    K, cal = s.calibration.range_intrinsics, s.calibration
-    meshes = {v.name: remove_spikes(range_to_mesh(v.range_mm, K, cfg.range_mesh), cfg.range_mesh, cfg.spikes).mesh
-              for v in views}
-    T0 = {v.name: invert(T_scanner_from_model(v.angle_deg, np.asarray(cal.axis_point_mm),
-                                                np.asarray(cal.axis_direction))) for v in views}
-    return {"meshes": meshes, "landmarks": {v.name: v.landmarks for v in views}, "T0": T0, "K": K,
-            "config": cfg.registration}
+    r = registration_inputs(read_session(root), cfg)
+    return {"meshes": r.meshes, "landmarks": r.landmarks, "T0": r.T0, "K": r.K, "config": cfg.registration}
 
 
 def record_sets(inp: dict[str, Any]) -> list[tuple[F64, F64, F64, F64]]:
@@ -206,7 +176,7 @@ def first_call(sets: list[tuple[F64, F64, F64, F64]], tmp: Path) -> dict[str, An
     np.savez(path, src=src, dst=dst, w=w, prior=prior)
     out: dict[str, Any] = {}
     for name in IMPLEMENTATIONS:
-        r = subprocess.run([sys.executable, "-c", FIRST_CALL, name, str(path), str(HERE)], capture_output=True,
+        r = subprocess.run([sys.executable, "-c", FIRST_CALL, name, str(path)], capture_output=True,
                            text=True, cwd=REPO, check=True)
         out[name] = json.loads(r.stdout)
     return out
@@ -220,7 +190,7 @@ def command(root: Path, tmp: Path, runs: int) -> dict[str, Any]:
     for i in range(runs):
         for name in IMPLEMENTATIONS:
             out = tmp / f"cmd-{name}-{i}"
-            argv = [sys.executable, "-c", COMMAND, name, str(HERE), "reprocess", str(root), "--out", str(out),
+            argv = [sys.executable, "-c", COMMAND, name, "reprocess", str(root), "--out", str(out),
                     "--no-cache"]
             t0 = time.perf_counter()
             r = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=300)

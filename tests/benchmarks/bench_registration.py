@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from reconstructed import registration_inputs  # the script's folder is on sys.path
 
-from pipeline.geometry import T_scanner_from_model, apply, invert
-from pipeline.recon.rangemesh import range_to_mesh
+from pipeline.geometry import apply
 from pipeline.recon.register import (
     consensus_inliers,
     icp_joint,
@@ -34,8 +34,7 @@ from pipeline.recon.register import (
     register,
     register_landmarks,
 )
-from pipeline.recon.run import ReconConfig, load_views
-from pipeline.recon.spikes import remove_spikes
+from pipeline.recon.run import ReconConfig
 from pipeline.session_format import read_session
 from simulator.sessions import write_simulated_session
 
@@ -62,15 +61,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         write_simulated_session(Path(tmp) / "s", seed=args.seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
                                 wrinkle_depth_mm=0.3)
-        s = read_session(Path(tmp) / "s")
         cfg = ReconConfig()
-        views = load_views(s, cfg)
-    K, cal, rc = s.calibration.range_intrinsics, s.calibration, cfg.registration
-    meshes = {v.name: remove_spikes(range_to_mesh(v.range_mm, K, cfg.range_mesh), cfg.range_mesh, cfg.spikes).mesh
-              for v in views}
-    T0 = {v.name: invert(T_scanner_from_model(v.angle_deg, np.asarray(cal.axis_point_mm),
-                                                np.asarray(cal.axis_direction))) for v in views}
-    lms = {v.name: v.landmarks for v in views}
+        inp = registration_inputs(read_session(Path(tmp) / "s"), cfg)
+    meshes, lms, T0, K, rc = inp.meshes, inp.landmarks, inp.T0, inp.K, cfg.registration
 
     t0 = time.process_time()
     reg = register(meshes, lms, T0, K, rc, {n: prepare_icp_view(m, rc) for n, m in meshes.items()})
