@@ -61,9 +61,12 @@ def run() -> NoReturn:
     ``exit_at_once`` (every file it wrote is closed and nothing it made needs cleaning up) exits
     without the interpreter's teardown of its modules, 0.1–0.3 s after a reconstruction."""
     rc, at_once = _dispatch(None)
-    if at_once:
+    try:
         sys.stdout.flush()
         sys.stderr.flush()
+    except BrokenPipeError:  # the reader went away (`station … | head`): what it did not read is dropped
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    if at_once:
         os._exit(rc)
     sys.exit(rc)
 

@@ -81,6 +81,13 @@ def test_the_command_exits_at_once_with_its_output_complete(session: Path, tmp_p
     for name in OUTPUT_FILES:
         assert (out / name).is_file(), name
     assert json.loads((out / "report.json").read_text())["times_s"]["total"] > 0
+    # the reader of its stdout gone before it prints (`station reprocess … | head -0`): no traceback
+    p = subprocess.Popen([sys.executable, "-m", "station", "reprocess", str(session), "--out", str(out), "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()
+    err = p.stderr.read()
+    assert p.wait() == 0 and "Traceback" not in err and "BrokenPipe" not in err, err
     (session / read_session(session).view(_view_id(session, "left45")).range_file).write_bytes(b"not a PNG")
     bad = subprocess.run([sys.executable, "-m", "station", "reprocess", str(session), "--out", str(tmp_path / "o2")],
                          capture_output=True, text=True, env=env)
