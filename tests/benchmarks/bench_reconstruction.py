@@ -2,7 +2,8 @@
 simulated subjects (wall time of `reconstruct` in this process, `wall_s`, and of the whole
 `station reprocess` command run as a child process, `command_wall_s`; a forked child's peak RSS
 counts the parent's pages, so memory is this process's peak).
-Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``.
+Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``;
+``--spikes-only`` prints the spike figures alone (fast enough for many subjects, e.g. ``--seeds 101 … 140``).
 
 Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
 clicks; and two with head motion between views (σ 2 mm, 1.5° per view) for the landmark figures:
@@ -86,7 +87,31 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         nostril |= np.linalg.norm(vh - c, axis=1) < 8.0
     out["filled_patches_outside_nostrils"] = ev.summary(np.abs(d[fm.filled & ~nostril]))
     out["interior_holes"] = int(result.report["figures"]["edit"]["open_boundaries"] - 1)
-    # spikes: the stage's removals against the injected ones
+    out["spikes"] = spike_figures(result, truth, session_root)
+    # exact distances for the largest 1 % (a k-nearest-centroid search alone overestimates next to
+    # the reduced mesh's large triangles: up to 40× with k = 8, and still 0.07 instead of 0.002 mm
+    # on a test bump with k = 64)
+    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
+    out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
+                        "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
+                        **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
+    # the same inside the face region (the worst vertices overall sit in folds beside the ears)
+    rv_h = head_frame(result, truth, result.model.vertices)
+    d_fr = mesh_distances(fm.vertices[face], MeshDistance(result.model.vertices, result.model.faces, k=QUICK_K),
+                          REDUCTION_EXACT_MM)[0]
+    rface = face_region(truth, rv_h)
+    d_rf = mesh_distances(result.model.vertices[rface], MeshDistance(fm.vertices, fm.faces, k=QUICK_K),
+                          REDUCTION_EXACT_MM)[0]
+    out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
+    out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
+    out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
+    out["texture"] = texture_psnr(result, truth, session_root)
+    return out
+
+
+def spike_figures(result: ReconResult, truth: SessionTruth, session_root: Path) -> dict[str, Any]:
+    """The spike stages' removals (stage 2 and the free-space test) against the injected spikes,
+    over every view of one session: counts, fractions, by injected offset, and the misses."""
     s = read_session(session_root)
     det, inj, good, good_rm = 0, 0, 0, 0
     offset: list[np.ndarray] = []
@@ -115,39 +140,20 @@ def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> di
         off_surface.append(np.abs(ev.signed_offsets(pts, truth.vertices_head, truth.faces)))
         caught.append(gone[sp])
     off, got, perp = np.concatenate(offset), np.concatenate(caught), np.concatenate(off_surface)
-    out["spikes"] = {"injected": inj, "removed": det, "removed_fraction": det / max(inj, 1),
-                     "good": good, "good_removed": good_rm, "good_removed_fraction": good_rm / max(good, 1),
-                     "by_injected_offset_mm": {
-                         f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
-                                        else None}
-                         for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
-                         for k in [(off >= lo) & (off < hi)]},
-                     "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
-                     # how far the spikes left in the mesh sit off the true surface (mm): what they cost
-                     "missed_off_surface_mm": sorted(round(float(x), 3) for x in perp[~got]),
-                     "missed_injected_offset_mm": sorted(round(float(x), 3) for x in off[~got]),
-                     # spike-stage removals that another view saw as surface, put back after registration
-                     "confirmed_restored": int(sum(f.get("confirmed_restored", 0)
-                                                   for f in result.report["figures"]["spikes"].values()))}
-    # exact distances for the largest 1 % (a k-nearest-centroid search alone overestimates next to
-    # the reduced mesh's large triangles: up to 40× with k = 8, and still 0.07 instead of 0.002 mm
-    # on a test bump with k = 64)
-    red = reduction_error(fm.vertices, fm.faces, result.model.vertices, result.model.faces)
-    out["reduction"] = {"vertices_in": len(fm.vertices), "vertices_out": len(result.model.vertices),
-                        "reduction": 1.0 - len(result.model.vertices) / len(fm.vertices),
-                        **{k: red[k] for k in ("rms_mm", "hausdorff_mm", "border_moved_max_mm")}}
-    # the same inside the face region (the worst vertices overall sit in folds beside the ears)
-    rv_h = head_frame(result, truth, result.model.vertices)
-    d_fr = mesh_distances(fm.vertices[face], MeshDistance(result.model.vertices, result.model.faces, k=QUICK_K),
-                          REDUCTION_EXACT_MM)[0]
-    rface = face_region(truth, rv_h)
-    d_rf = mesh_distances(result.model.vertices[rface], MeshDistance(fm.vertices, fm.faces, k=QUICK_K),
-                          REDUCTION_EXACT_MM)[0]
-    out["reduction"]["face_rms_mm"] = float(np.sqrt(np.mean(d_fr**2)))
-    out["reduction"]["face_hausdorff_mm"] = float(max(d_fr.max(), d_rf.max()))
-    out["reduction"]["face_p999_mm"] = float(np.percentile(np.concatenate([d_fr, d_rf]), 99.9))
-    out["texture"] = texture_psnr(result, truth, session_root)
-    return out
+    return {"injected": inj, "removed": det, "removed_fraction": det / max(inj, 1),
+        "good": good, "good_removed": good_rm, "good_removed_fraction": good_rm / max(good, 1),
+        "by_injected_offset_mm": {
+            f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
+                           else None}
+            for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
+            for k in [(off >= lo) & (off < hi)]},
+        "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
+        # how far the spikes left in the mesh sit off the true surface (mm): what they cost
+        "missed_off_surface_mm": sorted(round(float(x), 3) for x in perp[~got]),
+        "missed_injected_offset_mm": sorted(round(float(x), 3) for x in off[~got]),
+        # spike-stage removals that another view saw as surface, put back after registration
+        "confirmed_restored": int(sum(f.get("confirmed_restored", 0)
+                                      for f in result.report["figures"]["spikes"].values()))}
 
 
 def ground_truth_rgb(truth: SessionTruth, session_root: Path) -> dict[str, np.ndarray]:
@@ -351,10 +357,38 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
     return out
 
 
+def benchmark_session(root: Path, seed: int) -> SessionTruth:
+    """Subject ``seed``'s main session: 0.1 mm depth noise, spikes, 1 px clicks, 0.3 mm wrinkle."""
+    return write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
+
+
+def spikes_only(seeds: list[int], work: Path) -> dict[str, Any]:
+    """The spike figures alone over many subjects (each main session reconstructed without report
+    images and reduction figures): per subject and their spread."""
+    subs: dict[str, Any] = {}
+    cfg = ReconConfig(report_images=False, reduction_figures=False)
+    for seed in seeds:
+        root = work / f"s{seed}"
+        truth = benchmark_session(root, seed)
+        res = reconstruct(read_session(root), work / f"out{seed}", cfg, use_cache=False)
+        f = spike_figures(res, truth, root)
+        subs[str(seed)] = {k: f[k] for k in ("injected", "removed", "removed_fraction", "good", "good_removed",
+                                             "good_removed_fraction", "missed_injected_offset_mm")}
+    rem = [s["removed_fraction"] for s in subs.values()]
+    good = [s["good_removed_fraction"] for s in subs.values()]
+    return {"subjects": subs, "summary": {
+        "subjects": len(subs), "removed_min": min(rem), "removed_median": float(np.median(rem)),
+        "good_removed_max": max(good),
+        "removed_pooled": sum(s["removed"] for s in subs.values()) / max(sum(s["injected"] for s in subs.values()), 1),
+        "good_removed_pooled": sum(s["good_removed"] for s in subs.values()) / max(sum(s["good"] for s in
+                                                                                     subs.values()), 1),
+        "subjects_removed_at_least_99pc": sum(r >= 0.99 for r in rem),
+        "subjects_good_removed_below_1pc": sum(g < 0.01 for g in good)}}
+
+
 def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
     root = work / f"s{seed}"
-    truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0,
-                                    wrinkle_depth_mm=0.3)
+    truth = benchmark_session(root, seed)
     session = read_session(root)
     t0 = time.perf_counter()
     res = reconstruct(session, work / f"out{seed}", cfg, use_cache=False)
@@ -536,7 +570,7 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
     from simulator.head import Identity, build_head, face_layout
 
     root = work / f"a{seed}"
-    truth = write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
+    truth = benchmark_session(root, seed)
     session = read_session(root)
     ident = Identity(**{k: (tuple(v) if isinstance(v, list) else v)  # type: ignore[arg-type]
                         for k, v in truth.identity.items()})
@@ -627,7 +661,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--ablation", action="store_true", help="print the figures behind the method choices")
+    ap.add_argument("--spikes-only", action="store_true",
+                    help="only the spike figures, e.g. over many subjects never tuned on (--seeds 101 … 140)")
     args = ap.parse_args()
+    if args.spikes_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            json.dump(spikes_only(args.seeds, Path(tmp)), sys.stdout, indent=1)
+        print()
+        return
     if args.ablation:
         with tempfile.TemporaryDirectory() as tmp:
             json.dump(ablation(args.seeds[0], Path(tmp)), sys.stdout, indent=1)
