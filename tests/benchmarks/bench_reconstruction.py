@@ -140,11 +140,11 @@ def spike_figures(result: ReconResult, truth: SessionTruth, session_root: Path) 
         off_surface.append(np.abs(ev.signed_offsets(pts, truth.vertices_head, truth.faces)))
         caught.append(gone[sp])
     off, got, perp = np.concatenate(offset), np.concatenate(caught), np.concatenate(off_surface)
-    return {"injected": inj, "removed": det, "removed_fraction": det / max(inj, 1),
+    return {
+        "injected": inj, "removed": det, "removed_fraction": det / max(inj, 1),
         "good": good, "good_removed": good_rm, "good_removed_fraction": good_rm / max(good, 1),
         "by_injected_offset_mm": {
-            f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any()
-                           else None}
+            f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any() else None}
             for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
             for k in [(off >= lo) & (off < hi)]},
         "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
@@ -153,7 +153,8 @@ def spike_figures(result: ReconResult, truth: SessionTruth, session_root: Path) 
         "missed_injected_offset_mm": sorted(round(float(x), 3) for x in off[~got]),
         # spike-stage removals that another view saw as surface, put back after registration
         "confirmed_restored": int(sum(f.get("confirmed_restored", 0)
-                                      for f in result.report["figures"]["spikes"].values()))}
+                                      for f in result.report["figures"]["spikes"].values())),
+    }
 
 
 def ground_truth_rgb(truth: SessionTruth, session_root: Path) -> dict[str, np.ndarray]:
@@ -378,12 +379,17 @@ def spikes_only(seeds: list[int], work: Path) -> dict[str, Any]:
     good = [s["good_removed_fraction"] for s in subs.values()]
     return {"subjects": subs, "summary": {
         "subjects": len(subs), "removed_min": min(rem), "removed_median": float(np.median(rem)),
-        "good_removed_max": max(good),
-        "removed_pooled": sum(s["removed"] for s in subs.values()) / max(sum(s["injected"] for s in subs.values()), 1),
-        "good_removed_pooled": sum(s["good_removed"] for s in subs.values()) / max(sum(s["good"] for s in
-                                                                                     subs.values()), 1),
+        "good_removed_max": max(good), **pooled_spikes(list(subs.values())),
         "subjects_removed_at_least_99pc": sum(r >= 0.99 for r in rem),
         "subjects_good_removed_below_1pc": sum(g < 0.01 for g in good)}}
+
+
+def pooled_spikes(figures: list[dict[str, Any]]) -> dict[str, float]:
+    """Spike and good-sample removal over all the given sessions' views together (`spike_figures`
+    of each): the detection rate of the test set as a whole."""
+    def rate(num: str, den: str) -> float:
+        return sum(f[num] for f in figures) / max(sum(f[den] for f in figures), 1)
+    return {"removed_pooled": rate("removed", "injected"), "good_removed_pooled": rate("good_removed", "good")}
 
 
 def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
@@ -699,6 +705,7 @@ def main() -> None:
             vals += [v[key] for v in d.values()]
         return float(max(vals))
 
+    pooled = pooled_spikes([s["spikes"] for s in subs])
     out["summary"] = {
         "landmark_1mm_clicks_alone_rotation_deg_max": worst_views(["one_mm_clicks_session", "landmarks_alone"],
                                                                   "rotation_deg"),
@@ -738,11 +745,8 @@ def main() -> None:
         "spikes_offset_1_1.5mm_removed_min": float(min(
             s["spikes"]["by_injected_offset_mm"]["1.0-1.5"]["removed_fraction"] for s in subs)),
         "good_removed_max": worst(["spikes", "good_removed_fraction"]),
-        # over all subjects' views together: the detection rate of the test set as a whole
-        "spikes_removed_pooled": sum(s["spikes"]["removed"] for s in subs) / max(sum(s["spikes"]["injected"]
-                                                                                     for s in subs), 1),
-        "good_removed_pooled": sum(s["spikes"]["good_removed"] for s in subs) / max(sum(s["spikes"]["good"]
-                                                                                        for s in subs), 1),
+        "spikes_removed_pooled": pooled["removed_pooled"],
+        "good_removed_pooled": pooled["good_removed_pooled"],
         "reduction_rms_mm_max": worst(["reduction", "rms_mm"]),
         "reduction_hausdorff_mm_max": worst(["reduction", "hausdorff_mm"]),
         "reduction_face_hausdorff_mm_max": worst(["reduction", "face_hausdorff_mm"]),
