@@ -63,11 +63,14 @@ def true_poses(truth: SessionTruth) -> dict[str, np.ndarray]:
     return {vid.rsplit("-", 1)[0]: invert(v.T_scanner_from_head) for vid, v in truth.views.items()}
 
 
-def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path) -> dict[str, Any]:
-    """Every accuracy figure of one reconstruction against its ground truth."""
+def accuracy(result: ReconResult, truth: SessionTruth, session_root: Path, face_depth_mm: float = 900.0
+             ) -> dict[str, Any]:
+    """Every accuracy figure of one reconstruction against its ground truth. The pose errors'
+    translations are taken at ``face_depth_mm`` on the front view's optical axis (the face, for
+    the turntable axis at 1000 mm)."""
     reg = result.registration
     Tt = true_poses(truth)
-    centre = np.array([0.0, 0.0, 900.0])
+    centre = np.array([0.0, 0.0, face_depth_mm])
     out: dict[str, Any] = {"landmark_registration": ev.pose_errors(reg.T_landmark, Tt, "front", centre),
                            "icp_registration": ev.pose_errors(reg.T_final, Tt, "front", centre)}
     fm = result.full_mesh
@@ -147,7 +150,7 @@ def spike_figures(result: ReconResult, truth: SessionTruth, session_root: Path) 
             f"{lo}-{hi}": {"injected": int(k.sum()), "removed_fraction": float(got[k].mean()) if k.any() else None}
             for lo, hi in ((0.0, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 3.0), (3.0, 5.0))
             for k in [(off >= lo) & (off < hi)]},
-        "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])],
+        "off_surface_mm_p10_p50_p90": [float(x) for x in np.percentile(perp, [10, 50, 90])] if len(perp) else None,
         # how far the spikes left in the mesh sit off the true surface (mm): what they cost
         "missed_off_surface_mm": sorted(round(float(x), 3) for x in perp[~got]),
         "missed_injected_offset_mm": sorted(round(float(x), 3) for x in off[~got]),
