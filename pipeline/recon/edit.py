@@ -19,13 +19,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
-from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
+from pipeline.recon.compiled import Kernels
 from pipeline.recon.merge import SphereGrid, grid_triangles, triangle_areas, triangle_cosines
+
+kernels = Kernels(__name__, __file__)
 
 F64 = NDArray[np.float64]
 
@@ -337,7 +339,7 @@ def boundary_edges(faces: NDArray[np.int64]) -> NDArray[np.int64]:
     return e[np.sort(single)]
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((int64[:, ::1], int64[::1]))(int64[:, ::1])")
 def _edge_keys(faces: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Every face's edges (3M, 2): all (v0, v1), then all (v1, v2), then all (v2, v0); and each edge's
     direction-free key min·n + max (n = the largest vertex index + 1)."""
@@ -372,7 +374,7 @@ def area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
     return _area_normals(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64))
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("float64[:, ::1](float64[:, ::1], int64[:, ::1])")
 def _area_normals(vertices: F64, faces: NDArray[np.int64]) -> F64:
     """`area_normals`: NumPy's cross product, then the sums in np.add.at's order (corner 0 of every
     face, then corner 1, then 2), so the same numbers."""

@@ -23,13 +23,15 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 
 from pipeline.geometry import Intrinsics, apply, invert
+from pipeline.recon.compiled import Kernels
 from pipeline.recon.rangemesh import RangeMesh, inverse_variance
 from pipeline.render import Renderer
+
+kernels = Kernels(__name__, __file__)
 
 F64 = NDArray[np.float64]
 
@@ -272,7 +274,8 @@ def eval_quadrics(coef: F64, ok: NDArray[np.bool_], u: F64, v: F64, partial: boo
     return depth, flag
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((float64[::1], boolean[::1]))"
+                "(float64[:, ::1], boolean[::1], int64, int64, float64[::1], float64[::1], boolean)")
 def _eval_quadrics(coef: F64, ok: NDArray[np.bool_], h: int, w: int, u: F64, v: F64, partial: bool
                    ) -> tuple[F64, NDArray[np.bool_]]:
     """`eval_quadrics` on flat (H·W, 6) coefficients; corners in the order (0, 0), (0, 1), (1, 0),
@@ -347,7 +350,8 @@ def quadric_radius(mesh: RangeMesh, T_model_from_scanner: F64, radius: F64, tri:
     return out
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((float64[::1], float64[::1], boolean[::1]))"
+                "(float64[::1], float64[::1], int64[:, ::1], int64[::1], int64, int64, float64, float64, float64)")
 def _range_coordinates(phi: F64, psi: F64, faces: NDArray[np.int64], cells: NDArray[np.int64], w: int, W: int,
                        phi0: float, psi0: float, step: float) -> tuple[F64, F64, NDArray[np.bool_]]:
     """Per covered cell (flat index in a grid ``w`` wide) and its triangle (vertex indices into a range
@@ -519,7 +523,7 @@ def triangle_areas(points: F64, tris: NDArray[np.int64]) -> F64:
                                  np.ascontiguousarray(tris, dtype=np.int64), np.zeros(3))[1]
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("UniTuple(float64[::1], 2)(float64[:, ::1], int64[:, ::1], float64[::1])")
 def _triangle_terms(points: F64, tris: NDArray[np.int64], centre: F64) -> tuple[F64, F64]:
     """Per triangle (a, b, c): n = (b − a) × (c − a); the cosine of n with the centroid's radial
     direction and |n|. The same operations in the same order as NumPy's cross, sum and norm (so

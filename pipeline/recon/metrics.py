@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
+
+from pipeline.recon.compiled import Kernels
+
+kernels = Kernels(__name__, __file__)
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernels.helper(inline="always")
 def _closest_point(px: float, py: float, pz: float, v: F64, ia: int, ib: int, ic: int) -> tuple[float, float, float]:
     """Closest point on triangle (v[ia], v[ib], v[ic]) to p, by Ericson's Voronoi regions."""
     ax, ay, az = v[ia, 0], v[ia, 1], v[ia, 2]
@@ -49,7 +52,7 @@ def _closest_point(px: float, py: float, pz: float, v: F64, ia: int, ib: int, ic
     return ax + abx * s + acx * t, ay + aby * s + acy * t, az + abz * s + acz * t
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("float64[:, ::1](float64[:, ::1], float64[:, ::1], int64[:, ::1])")
 def _closest_rows(p: F64, v: F64, f: I64) -> F64:
     out = np.empty_like(p)
     for i in range(len(p)):
@@ -57,7 +60,8 @@ def _closest_rows(p: F64, v: F64, f: I64) -> F64:
     return out
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((float64[:, ::1], float64[::1], int64[::1]))"
+                "(float64[:, ::1], float64[:, ::1], int64[:, ::1], int64[::1], int64[::1])")
 def closest_among(p: F64, v: F64, f: I64, ptr: I64, cand: I64) -> tuple[F64, F64, I64]:
     """For each point p[i], the closest point (mm), its distance and triangle among the candidate
     triangles cand[ptr[i]:ptr[i + 1]] of the mesh (v, f); distance inf and triangle -1 if none."""

@@ -15,8 +15,11 @@ Parameters x (6,): rotation vector (rad) about the landmarks' centroid, then tra
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from pipeline.recon.compiled import Kernels
+
+kernels = Kernels(__name__, __file__)
 
 F64 = NDArray[np.float64]
 Args = tuple[F64, F64, F64, F64, F64]  # rel, centre, dst, W, prior: see landmark_energy
@@ -30,7 +33,7 @@ _ZEPS = 1e-11  # absolute floor of a line minimum's tolerance (step units): a mi
 _TINY = 1e-21  # keeps the parabolic extrapolation's denominator off zero
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("float64[:, ::1](float64[::1])")
 def rotvec_matrix(w: F64) -> F64:
     """Rotation matrix of a rotation vector (rad), Rodrigues' formula."""
     th = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
@@ -40,7 +43,8 @@ def rotvec_matrix(w: F64) -> F64:
     return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("float64"
+                "(float64[::1], float64[:, ::1], float64[::1], float64[:, ::1], float64[:, :, ::1], float64[::1])")
 def landmark_energy(x: F64, rel: F64, centre: F64, dst: F64, W: F64, prior: F64) -> float:
     """Eq. 1 in its Mahalanobis form plus the prior (mm², with W in mm⁻² and prior in rad⁻²/mm⁻²):
     Σ rᵢᵀ Wᵢ rᵢ + Σ priorⱼ xⱼ², rᵢ = R(x[:3]) relᵢ + centre + x[3:] − dstᵢ; rel (N, 3) the source
@@ -58,7 +62,7 @@ def landmark_energy(x: F64, rel: F64, centre: F64, dst: F64, W: F64, prior: F64)
     return e
 
 
-@njit(cache=True, nogil=True)
+@kernels.helper()
 def _along(x: F64, d: F64, alpha: float, buf: F64, args: Args, count: NDArray[np.int64],
            maxfev: int) -> float:
     """Energy at x + α d, counted in count[0]; +inf once maxfev evaluations are spent (never taken
@@ -71,7 +75,7 @@ def _along(x: F64, d: F64, alpha: float, buf: F64, args: Args, count: NDArray[np
     return landmark_energy(buf, *args)
 
 
-@njit(cache=True, nogil=True)
+@kernels.helper()
 def _line_minimum(x: F64, d: F64, f0: float, tol: float, maxfev: int, buf: F64, args: Args,
                   count: NDArray[np.int64]) -> tuple[float, float]:
     """Minimum over α of f(x + α d), f0 = f(x): a bracket downhill from α = 0, 1 (golden growth with
@@ -185,7 +189,9 @@ def _line_minimum(x: F64, d: F64, f0: float, tol: float, maxfev: int, buf: F64, 
     return xm, fx
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((float64[::1], float64, int64, boolean))"
+                "(float64[::1], float64[:, ::1], float64[::1], float64[:, ::1], float64[:, :, ::1], float64[::1],"
+                " float64, float64, int64)")
 def powell_landmark_energy(x0: F64, rel: F64, centre: F64, dst: F64, W: F64, prior: F64,
                            xtol: float, ftol: float, maxfev: int) -> tuple[F64, float, int, bool]:
     """Minimise ``landmark_energy(x, rel, centre, dst, W, prior)`` from x0 (6,) by Powell's method,

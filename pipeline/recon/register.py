@@ -13,15 +13,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import Intrinsics, apply, homogeneous, invert, pixel_rays, project_points
+from pipeline.recon.compiled import Kernels
 from pipeline.recon.errors import LandmarkError, RegistrationError
 from pipeline.recon.powell import powell_landmark_energy, rotvec_matrix
 from pipeline.recon.rangemesh import RangeMesh, inverse_variance
+
+kernels = Kernels(__name__, __file__)
 
 F64 = NDArray[np.float64]
 
@@ -295,7 +297,7 @@ def turntable_prior(config: RegistrationConfig) -> F64:
     return np.array([1.0 / var_rot] * 3 + [1.0 / var_tr] * 3)
 
 
-@njit(cache=True, nogil=True)
+@kernels.helper()
 def _plane_frame(p0: F64, p1: F64, p2: F64, E: F64) -> None:
     """E (3, 3) ← right-handed orthonormal frame (columns: along p1 − p0, in-plane across it,
     normal) of the plane through three points."""
@@ -311,7 +313,7 @@ def _plane_frame(p0: F64, p1: F64, p2: F64, E: F64) -> None:
     E[2, 1] = E[0, 2] * E[1, 0] - E[1, 2] * E[0, 0]
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((int64, boolean[::1]))(float64[:, ::1], float64[:, ::1], float64)")
 def _consensus_kernel(src: F64, dst: F64, tol_mm: float) -> tuple[int, NDArray[np.bool_]]:
     """Best 3-landmark rigid fit of src → dst (N, 3) mm over all triplets i < j < k (lexicographic):
     its inlier count (−1 if every triplet is near-collinear) and inlier mask. Three points span a
@@ -607,7 +609,8 @@ def sample_quadrics(quadric: F64, uv: F64, K: Intrinsics) -> tuple[F64, NDArray[
     return pixel_rays(uv, K) * z[:, None], ok
 
 
-@njit(cache=True, nogil=True)
+@kernels.export("Tuple((float64[::1], boolean[::1], float64[:, ::1], boolean[::1]))"
+                "(float64[:, :, ::1], float64[:, :, ::1], float64[:, ::1])")
 def _sample_quadric_attrs(quadric: F64, attrs: F64, uv: F64) -> tuple[F64, NDArray[np.bool_], F64,
                                                                       NDArray[np.bool_]]:
     """`sample_quadrics`' depth z (N,) and `sample_grid` of ``attrs`` (N, C) at range pixel coords uv
