@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import sys
@@ -13,9 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from drivers.environment import SCANNER_PID, SCANNER_VID, matching_usb_devices, serial_ports, usb_backend_info
+from pipeline.recon import compiled
 
 PACKAGES = ("numpy", "scipy", "trimesh", "opencv-contrib-python-headless", "moderngl", "pyusb",
-            "libusb-package", "pyserial", "jsonschema", "pyfqmr", "xatlas", "rich")
+            "libusb-package", "pyserial", "jsonschema", "pyfqmr", "xatlas", "rich", "numba")
 MIN_FREE_GB = 2.0
 
 
@@ -93,8 +95,20 @@ def _disk(sessions: Path) -> Check:
     return Check("disk", True, detail)
 
 
+def _kernels() -> Check:
+    served, jit = compiled.status()
+    if not jit:
+        return Check("reconstruction kernels", True, f"built ahead of time for this source ({len(served)} modules)")
+    # numba's JIT runs the same kernels, only ≈ 0.5 s slower a reprocess: not a failure
+    why = (f"{compiled.FORCE_JIT} is set" if os.environ.get(compiled.FORCE_JIT, "") not in ("", "0")
+           else "not built for this source; python -m pipeline.recon.build_kernels makes station reprocess "
+                "≈ 0.5 s faster")
+    return Check("reconstruction kernels", True,
+                 f"numba's JIT for {', '.join(n.rsplit('.', 1)[-1] for n in jit)} ({why})")
+
+
 def run_checks(sessions: Path) -> list[Check]:
-    return [_packages(), _libusb(), _usb_devices(), _serial(), _egl(), _disk(sessions)]
+    return [_packages(), _libusb(), _usb_devices(), _serial(), _egl(), _kernels(), _disk(sessions)]
 
 
 def run(args: argparse.Namespace) -> int:

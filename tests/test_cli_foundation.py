@@ -52,10 +52,12 @@ def test_doctor_json_reports_each_check(tmp_path: Path) -> None:
     r = station("doctor", "--json", "--sessions", str(tmp_path))
     report = json.loads(r.stdout)
     names = [c["name"] for c in report["checks"]]
-    assert names == ["packages", "libusb", "scanner (USB)", "serial ports", "headless OpenGL (EGL)", "disk"]
+    assert names == ["packages", "libusb", "scanner (USB)", "serial ports", "headless OpenGL (EGL)",
+                     "reconstruction kernels", "disk"]
     egl = report["checks"][4]
     assert egl["ok"], egl  # CI renders headless, so EGL must open here
     assert "llvmpipe" in egl["detail"] or "OpenGL" in egl["detail"]
+    assert report["checks"][5]["detail"].startswith("built ahead of time"), report["checks"][5]  # .ci/setup built them
     assert all(c["ok"] or c["fix"] for c in report["checks"]), "every failure needs a fix line"
     assert r.returncode == (0 if report["ok"] else 1)
 

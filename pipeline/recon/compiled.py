@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import importlib.util
 import json
 import os
 from collections.abc import Callable
@@ -110,6 +111,19 @@ def _guarded(aot: Callable[..., Any], signature: str) -> Callable[..., Any]:
         return aot(*[c(a) for c, a in zip(convs, args, strict=True)])
     call.__name__ = call.__qualname__ = aot.__name__
     return call
+
+
+def status() -> tuple[list[str], list[str]]:
+    """(modules whose kernels the extension serves, modules left to numba's JIT), without importing them."""
+    built = _extension()
+    served: list[str] = []
+    jit: list[str] = []
+    for name in KERNEL_MODULES:
+        spec = importlib.util.find_spec(name)
+        origin = spec.origin if spec else None
+        ok = built is not None and origin is not None and built[1].get(name) == source_sha256(origin)
+        (served if ok else jit).append(name)
+    return served, jit
 
 
 def _jit(fn: Fn, **options: Any) -> Fn:
