@@ -30,6 +30,8 @@ def build() -> Path:
     for name in compiled.KERNEL_MODULES:
         mod = importlib.import_module(name)
         kernels: compiled.Kernels = mod.kernels
+        if kernels.ahead_of_time:  # imported before the JIT was forced: its helpers are plain Python
+            raise RuntimeError(f"{name} was imported before the build; run python -m pipeline.recon.build_kernels")
         for fname, (signature, fn) in kernels.exports.items():
             cc.export(compiled.symbol(name, fname), signature)(fn)
         assert mod.__file__ is not None

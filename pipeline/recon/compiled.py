@@ -8,7 +8,8 @@ A kernel module makes ``kernels = Kernels(__name__, __file__)`` and decorates wi
 modules in `KERNEL_MODULES` ahead of time (``numba.pycc``, for this machine's CPU) into one extension
 module beside this file, with a manifest of each module's source SHA-256. A module whose source is
 the one built takes its exports from the extension and numba is never imported: that saves a
-``station reprocess`` ≈ 0.7 s (numba's import, its start-up and the cache loads of 10 kernels).
+``station reprocess`` its import, start-up and kernel cache loads (a median 0.45 s a run over 28
+subjects, tests/benchmarks/bench_reprocess_command.py).
 Otherwise — no extension, a module edited since the build, or ``FACE_RECON_JIT=1`` in the
 environment — the module's kernels are numba JIT functions, compiled on first call and cached on
 disk, as before.
@@ -113,16 +114,21 @@ def _guarded(aot: Callable[..., Any], signature: str) -> Callable[..., Any]:
     return call
 
 
+def _built_for(module: str, file: str | None) -> ModuleType | None:
+    """The extension, if it was built from this very source of ``module``."""
+    built = _extension()
+    if built is None or file is None or built[1].get(module) != source_sha256(file):
+        return None
+    return built[0]
+
+
 def status() -> tuple[list[str], list[str]]:
     """(modules whose kernels the extension serves, modules left to numba's JIT), without importing them."""
-    built = _extension()
     served: list[str] = []
     jit: list[str] = []
     for name in KERNEL_MODULES:
         spec = importlib.util.find_spec(name)
-        origin = spec.origin if spec else None
-        ok = built is not None and origin is not None and built[1].get(name) == source_sha256(origin)
-        (served if ok else jit).append(name)
+        (served if _built_for(name, spec.origin if spec else None) else jit).append(name)
     return served, jit
 
 
@@ -138,8 +144,7 @@ class Kernels:
     def __init__(self, module: str, file: str) -> None:
         self.module = module
         self.exports: dict[str, tuple[str, Callable[..., Any]]] = {}  # name → (signature, Python function)
-        built = _extension()
-        self._ext = built[0] if built and built[1].get(module) == source_sha256(file) else None
+        self._ext = _built_for(module, file)
 
     @property
     def ahead_of_time(self) -> bool:

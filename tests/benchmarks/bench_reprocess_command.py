@@ -45,8 +45,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--repeats", type=int, default=2, help="runs per mode and subject")
     args = ap.parse_args()
-    probe = compiled.Kernels("pipeline.recon.powell", str(Path(compiled.__file__).with_name("powell.py")))
-    if not probe.ahead_of_time:
+    if compiled.status()[1]:
         raise SystemExit("the kernels are not built for this source: python -m pipeline.recon.build_kernels")
     subjects: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
