@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import shutil
 import sys
@@ -100,7 +99,7 @@ def _kernels() -> Check:
     if not jit:
         return Check("reconstruction kernels", True, f"built ahead of time for this source ({len(served)} modules)")
     # numba's JIT runs the same kernels, only ≈ 0.5 s slower a reprocess: not a failure
-    why = (f"{compiled.FORCE_JIT} is set" if os.environ.get(compiled.FORCE_JIT, "") not in ("", "0")
+    why = (f"{compiled.FORCE_JIT} is set" if compiled.jit_forced()
            else "not built for this source; python -m pipeline.recon.build_kernels makes station reprocess "
                 "≈ 0.5 s faster")
     return Check("reconstruction kernels", True,

@@ -65,8 +65,10 @@ def test_built_kernels_take_other_layouts_and_dtypes() -> None:
 
 
 def test_an_edited_module_falls_back_to_jit(tmp_path: Path) -> None:
+    source = ROOT / "pipeline/recon/metrics.py"
+    assert compiled.Kernels("pipeline.recon.metrics", str(source)).ahead_of_time
     edited = tmp_path / "metrics.py"
-    edited.write_text((ROOT / "pipeline/recon/metrics.py").read_text() + "\n# edited\n")
+    edited.write_text(source.read_text() + "\n# edited\n")
     assert not compiled.Kernels("pipeline.recon.metrics", str(edited)).ahead_of_time
 
 

@@ -48,10 +48,15 @@ def symbol(module: str, name: str) -> str:
     return f"{module.rsplit('.', 1)[-1]}__{name}"
 
 
+def jit_forced() -> bool:
+    """``FACE_RECON_JIT`` is set (to anything but 0): every module's kernels under numba's JIT."""
+    return os.environ.get(FORCE_JIT, "") not in ("", "0")
+
+
 @cache
 def _extension() -> tuple[ModuleType, dict[str, str]] | None:
     """The built extension and its manifest's source hashes, or None (absent, unreadable, or JIT forced)."""
-    if os.environ.get(FORCE_JIT, "") not in ("", "0"):
+    if jit_forced():
         return None
     try:
         sources = json.loads(MANIFEST.read_text())["sources"]
@@ -82,7 +87,7 @@ def _split_top(text: str) -> list[str]:
 def argument_converters(signature: str) -> list[Callable[[Any], Any]]:
     """Per argument of a numba signature string, a function giving exactly that type: an array
     C-contiguous of its dtype (a copy only if needed; wrong dimensions are an error) or a scalar."""
-    depth, i = 0, len(signature) - 1
+    depth = 0
     for i in range(len(signature) - 1, -1, -1):  # the argument list is the last top-level (...)
         depth += {")": 1, "(": -1}.get(signature[i], 0)
         if depth == 0:
