@@ -3,7 +3,9 @@
 A session is a directory with a manifest ``session.json`` and one folder per captured view
 attempt under ``views/``. Range frames are 16-bit PNGs of device counts
 (``mm = offset_mm + scale_mm · count``, count 0 = missing; depth along scanner +Z), RGB
-frames are 8-bit RGB PNGs registered to them (docs/frames.md).
+frames are 8-bit RGB PNGs registered to them (docs/frames.md). Since format 1.1 a view may
+also hold its motion re-scan (``rescan.png``, encoded like the range); readers must treat
+it as optional.
 
 Every write is atomic (temporary file, fsync, rename, fsync of the directory) and the
 manifest is rewritten last, so a crash leaves the old session or the new one; a view
@@ -37,7 +39,7 @@ from pipeline.errors import SessionFormatError
 from pipeline.geometry import Intrinsics
 
 FORMAT_NAME = "facescan-session"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 SUPPORTED_MAJOR = 1
 MANIFEST = "session.json"
 LOCK = ".session.lock"
@@ -118,6 +120,10 @@ class ViewCapture:
     range_counts: (H, W) uint16 device counts, mm = range_offset_mm + range_scale_mm · count, 0 = missing.
     rgb: (2H, 2W, 3) uint8 in RGB order, registered to the range image.
     Angles are turntable angles in degrees (docs/frames.md).
+    rescan_counts: optional (H, W) uint16, the same shape as range_counts: a second scan of the same
+    view at the same pose, taken right after the first (the station's motion re-scan), encoded like
+    the range: mm = rescan_offset_mm + rescan_scale_mm · count, 0 = missing. rescan_scale_mm and
+    rescan_offset_mm (mm) default to the primary's when None.
     """
 
     name: str
@@ -133,11 +139,18 @@ class ViewCapture:
     reason: str = ""
     captured_at: str | None = None
     frame_sequence: int | None = None
+    rescan_counts: NDArray[np.uint16] | None = None
+    rescan_scale_mm: float | None = None
+    rescan_offset_mm: float | None = None
 
 
 @dataclass(frozen=True)
 class ViewRecord:
-    """A view attempt as listed in the manifest. Landmarks are RGB pixel coordinates (u, v)."""
+    """A view attempt as listed in the manifest. Landmarks are RGB pixel coordinates (u, v).
+
+    Shapes are (height, width) in pixels, scales and offsets in mm. The ``rescan_*`` fields
+    describe the view's optional re-scan (format 1.1) and are all None when it has none.
+    """
 
     id: str
     name: str
@@ -159,10 +172,14 @@ class ViewRecord:
     landmarks: dict[str, tuple[float, float]]
     landmark_source: str
     frame_sequence: int | None
+    rescan_file: str | None = None
+    rescan_shape: tuple[int, int] | None = None
+    rescan_scale_mm: float | None = None
+    rescan_offset_mm: float | None = None
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ViewRecord:
-        rng, rgb, lm = d["range"], d["rgb"], d["landmarks"]
+        rng, rgb, lm, res = d["range"], d["rgb"], d["landmarks"], d.get("rescan")
         return cls(
             id=d["id"], name=d["name"], attempt=int(d["attempt"]), dir=d["dir"],
             planned_angle_deg=float(d["planned_angle_deg"]), measured_angle_deg=float(d["measured_angle_deg"]),
@@ -173,6 +190,10 @@ class ViewRecord:
             rgb_file=rgb["file"], rgb_shape=(int(rgb["height"]), int(rgb["width"])),
             landmarks={k: (float(v[0]), float(v[1])) for k, v in lm["points"].items()},
             landmark_source=lm["source"], frame_sequence=d.get("frame_sequence"),
+            rescan_file=None if res is None else res["file"],
+            rescan_shape=None if res is None else (int(res["height"]), int(res["width"])),
+            rescan_scale_mm=None if res is None else float(res["scale_mm"]),
+            rescan_offset_mm=None if res is None else float(res["offset_mm"]),
         )
 
 
@@ -354,11 +375,14 @@ def _semantic_errors(root: Path, manifest: Mapping[str, Any], verify: bool) -> t
             if v["name"] in accepted:
                 errors.append(f"{where}: a second accepted view named {v['name']!r} (first: {accepted[v['name']]})")
             accepted[v["name"]] = v["id"]
-        rng, rgb = v["range"], v["rgb"]
+        rng, rgb, res = v["range"], v["rgb"], v.get("rescan")
         if (rgb["width"], rgb["height"]) != (2 * rng["width"], 2 * rng["height"]):
             errors.append(f"{where}: rgb is {rgb['width']}x{rgb['height']} but must be twice the range size "
                           f"({2 * rng['width']}x{2 * rng['height']}) to be registered")
-        for key in ("range", "rgb"):
+        if res is not None and (res["width"], res["height"]) != (rng["width"], rng["height"]):
+            errors.append(f"{where}: rescan is {res['width']}x{res['height']} but must be the range size "
+                          f"({rng['width']}x{rng['height']})")
+        for key in [k for k in ("range", "rgb", "rescan") if k in v]:  # rescan is optional
             rel = v[key]["file"]
             if rel not in files:
                 errors.append(f"{where}: {key} file {rel} is not listed in files")
@@ -401,6 +425,13 @@ def validate_session(root: Path, verify: bool = True) -> ValidationReport:
 
 # ----------------------------------------------------------------------------- reader
 
+def _counts_to_mm(counts: NDArray[np.uint16], scale_mm: float, offset_mm: float) -> NDArray[np.float32]:
+    """Device counts → depth in mm (``offset_mm + scale_mm · count``) as float32, NaN where count is 0."""
+    mm = (offset_mm + scale_mm * counts.astype(np.float64)).astype(np.float32)
+    mm[counts == 0] = np.nan
+    return mm
+
+
 class Session:
     """A validated session on disk, read-only. Use ``read_session`` to open one."""
 
@@ -439,10 +470,18 @@ class Session:
 
     def load_range_mm(self, view: ViewRecord) -> NDArray[np.float32]:
         """Depth along scanner +Z in mm, (H, W) float32, NaN where the scanner saw nothing."""
-        counts = self.load_range_counts(view)
-        mm = (view.range_offset_mm + view.range_scale_mm * counts.astype(np.float64)).astype(np.float32)
-        mm[counts == 0] = np.nan
-        return mm
+        return _counts_to_mm(self.load_range_counts(view), view.range_scale_mm, view.range_offset_mm)
+
+    def load_rescan_mm(self, view: ViewRecord) -> NDArray[np.float32] | None:
+        """The view's re-scan as depth along scanner +Z in mm, (H, W) float32, NaN where missing.
+
+        None when the view has no re-scan (format 1.0, or a station that took none).
+        """
+        if (view.rescan_file is None or view.rescan_shape is None or view.rescan_scale_mm is None
+                or view.rescan_offset_mm is None):
+            return None
+        img = _read_png(self.path(view.rescan_file), f"view {view.id} rescan", view.rescan_shape, 16, 0)
+        return _counts_to_mm(np.asarray(img, dtype=np.uint16), view.rescan_scale_mm, view.rescan_offset_mm)
 
     def load_rgb(self, view: ViewRecord) -> NDArray[np.uint8]:
         """RGB image (2H, 2W, 3) uint8 in RGB order."""
@@ -564,9 +603,14 @@ class SessionWriter:
 
     # -- views
     def add_view(self, cap: ViewCapture) -> str:
-        """Write one view attempt durably, then list it in the manifest. Returns its id (``name-attempt``)."""
+        """Write one view attempt durably, then list it in the manifest. Returns its id (``name-attempt``).
+
+        The attempt's files (range, RGB and, when given, the re-scan) go into its folder in one
+        atomic rename.
+        """
         counts = np.asarray(cap.range_counts)
         rgb = np.asarray(cap.rgb)
+        rescan = None if cap.rescan_counts is None else np.asarray(cap.rescan_counts)
         if counts.dtype != np.uint16 or counts.ndim != 2:
             raise SessionFormatError(
                 f"view {cap.name}: range must be a 2-D uint16 array, got {counts.dtype} {counts.shape}")
@@ -574,6 +618,10 @@ class SessionWriter:
         if rgb.dtype != np.uint8 or rgb.shape != (2 * h, 2 * w, 3):
             raise SessionFormatError(
                 f"view {cap.name}: rgb must be uint8 ({2 * h}, {2 * w}, 3), got {rgb.dtype} {rgb.shape}")
+        if rescan is not None and (rescan.dtype != np.uint16 or rescan.shape != counts.shape):
+            raise SessionFormatError(
+                f"view {cap.name}: rescan must be uint16 {counts.shape} like the range, "
+                f"got {rescan.dtype} {rescan.shape}")
         if cap.status not in VIEW_STATUSES:
             raise SessionFormatError(f"view {cap.name}: status {cap.status!r} is not one of {VIEW_STATUSES}")
         if cap.status == "accepted" and any(
@@ -588,6 +636,8 @@ class SessionWriter:
         view_id = f"{cap.name}-{attempt}"
         rel_dir = f"views/{view_id}"
         blobs = {"range.png": _encode_png(counts), "rgb.png": _encode_png(np.ascontiguousarray(rgb[:, :, ::-1]))}
+        if rescan is not None:
+            blobs["rescan.png"] = _encode_png(rescan)
         tmp = views_dir / f".tmp-{view_id}-{secrets.token_hex(4)}"
         tmp.mkdir()
         try:
@@ -618,12 +668,18 @@ class SessionWriter:
             "frame_sequence": cap.frame_sequence,
             "quality": _jsonable(cap.quality),
             "scan_settings": {k: float(v) for k, v in cap.scan_settings.items()},
-            "range": {"file": f"{rel_dir}/range.png", "width": w, "height": h, "sample": "uint16",
-                      "scale_mm": float(cap.range_scale_mm), "offset_mm": float(cap.range_offset_mm),
-                      "missing_value": 0},
+            "range": _range_entry(f"{rel_dir}/range.png", w, h, cap.range_scale_mm, cap.range_offset_mm),
             "rgb": {"file": f"{rel_dir}/rgb.png", "width": 2 * w, "height": 2 * h},
             "landmarks": {"source": "none", "points": {}},
         }
+        if rescan is not None:
+            record["rescan"] = _range_entry(
+                f"{rel_dir}/rescan.png", w, h,
+                cap.range_scale_mm if cap.rescan_scale_mm is None else cap.rescan_scale_mm,
+                cap.range_offset_mm if cap.rescan_offset_mm is None else cap.rescan_offset_mm)
+            # A resumed 1.0 session now holds a 1.1 field; its version must say so.
+            if _version_tuple(self._manifest["format_version"]) < _version_tuple(FORMAT_VERSION):
+                self._manifest["format_version"] = FORMAT_VERSION
         self._manifest["views"].append(record)
         self._validated_commit(f"view {view_id}")
         return view_id
@@ -676,6 +732,18 @@ class SessionWriter:
         if errors:
             raise SessionFormatError(f"{what}: {errors[0]}")
         self._commit()
+
+
+def _range_entry(rel: str, width: int, height: int, scale_mm: float, offset_mm: float) -> dict[str, Any]:
+    """The manifest entry of a range-encoded image (range or re-scan): counts, mm = offset + scale · count."""
+    return {"file": rel, "width": width, "height": height, "sample": "uint16",
+            "scale_mm": float(scale_mm), "offset_mm": float(offset_mm), "missing_value": 0}
+
+
+def _version_tuple(version: str) -> tuple[int, int]:
+    """(major, minor) of a checked ``MAJOR.MINOR`` format version."""
+    major, minor = version.split(".")
+    return int(major), int(minor)
 
 
 def _file_entry(data: bytes) -> dict[str, Any]:

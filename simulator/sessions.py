@@ -2,8 +2,9 @@
 
 ``write_simulated_session`` renders the planned views of a virtual subject with
 :class:`simulator.world.SimWorld` and writes a complete session-format-v1 session with
-pipeline.session_format.SessionWriter: range and RGB per view, the simulated operator's landmark
-clicks (source "simulated"), and the ground truth as one attachment of kind "simulator-truth"
+pipeline.session_format.SessionWriter: range and RGB per view, by default a re-scan per view
+(format 1.1, like the station's motion re-scan), the simulated operator's landmark clicks
+(source "simulated"), and the ground truth as one attachment of kind "simulator-truth"
 (``truth/simulator-truth.npz``). ``load_truth`` reads that attachment back, and also the compact
 per-view JSON truth (``truth/<view id>.json``) that ``station capture --simulate`` writes.
 """
@@ -44,7 +45,9 @@ class ViewTruth:
     """Ground truth of one simulated view (transforms 4×4, mm; pixels are RGB px).
 
     spike_mask/missing_reason/true_depth_mm (200×200) are None when the truth came from the compact
-    JSON of ``station capture --simulate``, which does not carry them."""
+    JSON of ``station capture --simulate``, which does not carry them. rescan_spike_mask (200×200) marks
+    the spikes of the view's re-scan; None when the view has no re-scan or the truth does not carry it
+    (the compact JSON, truth files written before re-scans were simulated)."""
 
     view_id: str
     table_angle_deg: float
@@ -58,6 +61,7 @@ class ViewTruth:
     spike_mask: NDArray[np.bool_] | None
     missing_reason: NDArray[np.uint8] | None
     true_depth_mm: NDArray[np.float32] | None
+    rescan_spike_mask: NDArray[np.bool_] | None = None
 
 
 @dataclass
@@ -104,7 +108,8 @@ def write_simulated_session(root: Path | str, *, seed: int,
                             identity: Identity | None = None, mirror_symmetric: bool = False,
                             wrinkle_depth_mm: float = 0.0,
                             settings: Mapping[str, float] | None = None,
-                            axis_distance_mm: float = 1000.0, subject_id: str | None = None) -> SessionTruth:
+                            axis_distance_mm: float = 1000.0, subject_id: str | None = None,
+                            rescan: bool = True) -> SessionTruth:
     """Write a complete simulated session into ``root`` (must not hold a session yet).
 
     seed: subject identity (unless ``identity``) and every random effect; views: (name, table
@@ -112,7 +117,9 @@ def write_simulated_session(root: Path | str, *, seed: int,
     spikes: edge spikes on/off; motion_mm/motion_deg: head motion between views;
     calibration_error: scale of the seeded error between true and nominal set-up, and
     nominal_calibration: store the nominal (not the true) calibration in the session;
-    mirror_symmetric: remove left/right differences; wrinkle_depth_mm: add a forehead wrinkle.
+    mirror_symmetric: remove left/right differences; wrinkle_depth_mm: add a forehead wrinkle;
+    rescan: also store a re-scan per view (a second scan at the same pose with independent noise and
+    spikes, from its own random stream, so the primary scans are bit-identical to ``rescan=False``).
     Returns the ground truth (also stored as the "simulator-truth" attachment).
     """
     if (Path(root) / MANIFEST).exists():
@@ -138,22 +145,22 @@ def write_simulated_session(root: Path | str, *, seed: int,
             for name, angle in views:
                 world.set_table_angle(angle)
                 cap = world.capture(s)
+                again = world.rescan(s) if rescan else None
                 offset = s["focus_mm"] - RANGE_WINDOW_BEFORE_FOCUS_MM
-                counts = np.where(np.isnan(cap.range_mm), 0,
-                                  np.clip(np.rint((cap.range_mm.astype(np.float64) - offset) / SCALE_MM),
-                                          1, 65535)).astype(np.uint16)
                 valid = float(np.isfinite(cap.range_mm).mean())
                 vid = w.add_view(ViewCapture(name=name, planned_angle_deg=angle, measured_angle_deg=angle,
-                                             range_counts=counts, range_scale_mm=SCALE_MM, range_offset_mm=offset,
-                                             rgb=cap.rgb, scan_settings=s,
+                                             range_counts=_counts(cap.range_mm, offset), range_scale_mm=SCALE_MM,
+                                             range_offset_mm=offset, rgb=cap.rgb, scan_settings=s,
                                              quality={"valid_fraction": valid, "simulated": True},
-                                             frame_sequence=cap.truth.capture_index))
+                                             frame_sequence=cap.truth.capture_index,
+                                             rescan_counts=None if again is None else _counts(again.range_mm, offset)))
                 w.set_landmarks(vid, cap.truth.clicked_landmarks_px, source="simulated")
                 t = cap.truth
                 view_truth[vid] = ViewTruth(vid, t.table_angle_deg, t.K_range, t.T_scanner_from_head,
                                             t.T_scanner_from_model, t.T_model_from_head, t.landmarks_px,
                                             t.landmark_visible, t.clicked_landmarks_px, t.spike_mask,
-                                            t.missing_reason, t.true_depth_mm)
+                                            t.missing_reason, t.true_depth_mm,
+                                            None if again is None else again.truth.spike_mask)
             truth = SessionTruth(seed=seed, identity=dataclasses.asdict(p), vertices_head=head.vertices,
                                  faces=head.faces, uv=head.uv, albedo=head.albedo,
                                  T_model_from_head=world.mesh.T_model_from_object.copy(),
@@ -163,6 +170,12 @@ def write_simulated_session(root: Path | str, *, seed: int,
     finally:
         world.close()
     return truth
+
+
+def _counts(range_mm: NDArray[np.float32], offset_mm: float) -> NDArray[np.uint16]:
+    """Range in mm (NaN missing) → device counts at SCALE_MM mm per count above ``offset_mm``, 0 = missing."""
+    return np.where(np.isnan(range_mm), 0,
+                    np.clip(np.rint((range_mm.astype(np.float64) - offset_mm) / SCALE_MM), 1, 65535)).astype(np.uint16)
 
 
 def _encode_truth(t: SessionTruth) -> bytes:
@@ -177,6 +190,8 @@ def _encode_truth(t: SessionTruth) -> bytes:
         for key in ("T_scanner_from_head", "T_scanner_from_model", "T_model_from_head", "spike_mask",
                     "missing_reason", "true_depth_mm"):
             arrays[f"{vid}/{key}"] = getattr(v, key)
+        if v.rescan_spike_mask is not None:
+            arrays[f"{vid}/rescan_spike_mask"] = v.rescan_spike_mask
         meta["views"][vid] = {
             "table_angle_deg": v.table_angle_deg, "K_range": v.K_range.to_dict(),
             "landmarks_px": {k: list(p) for k, p in v.landmarks_px.items()},
@@ -220,7 +235,8 @@ def load_truth(session: Session | Path | str, seed: int | None = None) -> Sessio
                 landmark_visible={k: bool(b) for k, b in m["landmark_visible"].items()},
                 clicked_landmarks_px={k: (float(p[0]), float(p[1])) for k, p in m["clicked_landmarks_px"].items()},
                 spike_mask=z[f"{vid}/spike_mask"], missing_reason=z[f"{vid}/missing_reason"],
-                true_depth_mm=z[f"{vid}/true_depth_mm"])
+                true_depth_mm=z[f"{vid}/true_depth_mm"],
+                rescan_spike_mask=z[f"{vid}/rescan_spike_mask"] if f"{vid}/rescan_spike_mask" in z.files else None)
         lm = z["landmarks_head"]
         return SessionTruth(seed=int(meta["seed"]), identity=meta["identity"], vertices_head=z["vertices_head"],
                             faces=z["faces"], uv=z["uv"], albedo=z["albedo"], T_model_from_head=z["T_model_from_head"],
@@ -278,7 +294,7 @@ def _truth_from_capture_json(s: Session, files: list[str], seed: int | None) -> 
             landmarks_px={k: (float(p[0]), float(p[1])) for k, p in d["landmarks_px"].items()},
             landmark_visible={k: bool(b) for k, b in d["landmark_visible"].items()},
             clicked_landmarks_px={k: (float(p[0]), float(p[1])) for k, p in d["clicked_landmarks_px"].items()},
-            spike_mask=None, missing_reason=None, true_depth_mm=None)
+            spike_mask=None, missing_reason=None, true_depth_mm=None, rescan_spike_mask=None)
     return SessionTruth(seed=seed, identity=dataclasses.asdict(identity), vertices_head=head.vertices,
                         faces=head.faces, uv=head.uv, albedo=head.albedo,
                         T_model_from_head=homogeneous(np.eye(3), np.asarray(HEAD_IN_MODEL_MM, np.float64)),

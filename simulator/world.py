@@ -4,11 +4,12 @@ Frames (docs/frames.md): the subject's ``head`` frame is placed in the ``model``
 ``T_model_from_head``; the model frame turns with the table (angle θ, GRBL axis X, degrees);
 the table sits on the calibrated axis in the ``scanner`` frame. ``SimWorld.capture(settings)``
 renders one scan through :class:`simulator.optics.ScannerOptics` and returns the range image,
-the registered RGB image and the complete ground truth of that frame.
+the registered RGB image and the complete ground truth of that frame; ``SimWorld.rescan(settings)``
+scans the same view again with independent noise (the station's motion re-scan).
 
-Thread safety: ``set_table_angle`` (called by the GRBL emulator thread) and ``capture`` (called by
-the scanner emulator thread) may run concurrently: the scene state has its own short-held lock and
-captures are serialised by a second one.
+Thread safety: ``set_table_angle`` (called by the GRBL emulator thread) and ``capture``/``rescan``
+(called by the scanner emulator thread) may run concurrently: the scene state has its own
+short-held lock and captures are serialised by a second one.
 """
 
 from __future__ import annotations
@@ -98,6 +99,19 @@ def _rot(axis: F64, deg: float) -> F64:
     t = np.radians(deg)
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * K @ K
+
+
+def _checked_settings(settings: Mapping[str, float] | None) -> dict[str, float]:
+    """The device defaults overridden by ``settings``; ValueError on an unknown key or a value out of range."""
+    s = dict(DEFAULT_SETTINGS)
+    for k, v in (settings or {}).items():
+        if k not in SETTING_LIMITS:
+            raise ValueError(f"unknown scan setting {k!r}; known: {', '.join(SETTING_LIMITS)}")
+        lo, hi = SETTING_LIMITS[k]
+        if not lo <= float(v) <= hi:
+            raise ValueError(f"scan setting {k}={v} is outside {lo}…{hi}")
+        s[k] = float(v)
+    return s
 
 
 class SimWorld:
@@ -211,14 +225,7 @@ class SimWorld:
     # -- capture --------------------------------------------------------------------------------
     def capture(self, settings: Mapping[str, float] | None = None) -> SimCapture:
         """Synthesise one scan at the current table angle with these scan settings."""
-        s = dict(DEFAULT_SETTINGS)
-        for k, v in (settings or {}).items():
-            if k not in SETTING_LIMITS:
-                raise ValueError(f"unknown scan setting {k!r}; known: {', '.join(SETTING_LIMITS)}")
-            lo, hi = SETTING_LIMITS[k]
-            if not lo <= float(v) <= hi:
-                raise ValueError(f"scan setting {k}={v} is outside {lo}…{hi}")
-            s[k] = float(v)
+        s = _checked_settings(settings)
         # Captures run one at a time, but hold the state lock only to read the scene, so the
         # turntable can keep reporting its position during a scan.
         with self._capture_lock:
@@ -229,19 +236,44 @@ class SimWorld:
                 motion, motion_dir = self._scan_motion_mm, self._scan_motion_dir.copy()
                 self._scan_motion_mm = 0.0
             rng = np.random.default_rng([self.seed, 7003, index])
-            K = self.intrinsics_for(s["fov_deg"])
-            T_s_m = T_scanner_from_model(angle, self.axis_point_mm, self.axis_direction)
-            T_m_h = self.T_model_from_head(angle)
-            T_s_h = T_s_m @ T_m_h
-            sweep = None
-            if motion != 0.0:
-                sweep = [homogeneous(np.eye(3), motion * f * motion_dir) @ T_s_h for f in np.linspace(0, 1, 4)]
-            window = (s["focus_mm"] - RANGE_WINDOW_BEFORE_FOCUS_MM,
-                      s["focus_mm"] - RANGE_WINDOW_BEFORE_FOCUS_MM + 65535 / 64)
-            scan = self.optics.scan(self.mesh, sweep[-1] if sweep else T_s_h, K, s, rng, sweep_poses=sweep,
-                                    range_window_mm=window)
-            truth = self._truth(index, angle, s, K, T_s_m, T_m_h, sweep[-1] if sweep else T_s_h, scan, rng)
-            truth.moved_during_scan_mm = motion
+            return self._scan(index, angle, s, rng, motion, motion_dir)
+
+    def rescan(self, settings: Mapping[str, float] | None = None) -> SimCapture:
+        """Synthesise a second scan of the last capture's view: the current table angle, the same pose.
+
+        Noise, spikes and RGB effects are independent of the first scan's: they come from their own
+        random stream ``[seed, 7004, index]`` (index = the repeated scan's capture index), and the
+        capture counter is not advanced, so every ``capture()`` is the same with or without re-scans.
+        The subject holds still; a motion set by ``inject_scan_motion`` stays pending for the next
+        ``capture()``. ``truth.capture_index`` is the repeated scan's.
+        """
+        s = _checked_settings(settings)
+        with self._capture_lock:
+            with self._lock:
+                if self._captures == 0:
+                    raise RuntimeError("rescan() repeats the last scan, but capture() was never called")
+                angle = self._angle_deg
+                index = self._captures - 1
+            rng = np.random.default_rng([self.seed, 7004, index])
+            return self._scan(index, angle, s, rng)
+
+    def _scan(self, index: int, angle: float, s: dict[str, float], rng: np.random.Generator, motion: float = 0.0,
+              motion_dir: F64 | None = None) -> SimCapture:
+        """Render one scan at table angle ``angle`` (deg); the subject moves ``motion`` mm along the unit
+        vector ``motion_dir`` (scanner frame) during the sweep, or holds still without one."""
+        K = self.intrinsics_for(s["fov_deg"])
+        T_s_m = T_scanner_from_model(angle, self.axis_point_mm, self.axis_direction)
+        T_m_h = self.T_model_from_head(angle)
+        T_s_h = T_s_m @ T_m_h
+        sweep = None
+        if motion != 0.0 and motion_dir is not None:
+            sweep = [homogeneous(np.eye(3), motion * f * motion_dir) @ T_s_h for f in np.linspace(0, 1, 4)]
+        window = (s["focus_mm"] - RANGE_WINDOW_BEFORE_FOCUS_MM,
+                  s["focus_mm"] - RANGE_WINDOW_BEFORE_FOCUS_MM + 65535 / 64)
+        scan = self.optics.scan(self.mesh, sweep[-1] if sweep else T_s_h, K, s, rng, sweep_poses=sweep,
+                                range_window_mm=window)
+        truth = self._truth(index, angle, s, K, T_s_m, T_m_h, sweep[-1] if sweep else T_s_h, scan, rng)
+        truth.moved_during_scan_mm = motion
         return SimCapture(range_mm=scan.range_mm, rgb=scan.rgb, truth=truth)
 
     def _truth(self, index: int, angle: float, s: dict[str, float], K: Intrinsics, T_s_m: F64, T_m_h: F64,

@@ -1,4 +1,5 @@
-"""The guided capture session: preflight, one scan per planned view, gates, retakes, resume.
+"""The guided capture session: preflight, one scan per planned view (and with ``motion_rescan`` a
+quick re-scan for the motion gate, kept in the session too), gates, retakes, resume.
 
 Every attempt is written to the session the moment it is captured (pipeline.session_format
 writes atomically), so a session stopped at any point — SIGKILL, an unplugged device, a
@@ -340,29 +341,37 @@ class CaptureSession:
                 elif decision == "r":
                     auto_retakes = 0
                 else:
-                    self._store(view, scan, rep, measured, status, reason)
+                    self._store(view, scan, rescan, rep, measured, status, reason)
                     self.result.failed_gates[view.name] = reason
                     ui.say(f"  {view.name} still fails after {self.cfg.max_retakes} retakes: {reason}. "
                            "It is left out; fix the cause and resume the session to take it again.")
                     return
-            view_id = self._store(view, scan, rep, measured, status, reason)
+            view_id = self._store(view, scan, rescan, rep, measured, status, reason)
             if status == "accepted":
                 self.result.accepted[view.name] = view_id
                 return
             retake_words = "retaking it" if status == "rejected" else "retaking as asked"
             ui.say(f"  {view.name}: {reason} — {retake_words}.")
 
-    def _store(self, view: ViewPlan, scan: ScanResult, rep: QualityReport, measured: float, status: str,
-               reason: str) -> str:
-        """Write one attempt (atomically, at once), then its preview, landmarks and truth."""
+    def _store(self, view: ViewPlan, scan: ScanResult, rescan: ScanResult | None, rep: QualityReport,
+               measured: float, status: str, reason: str) -> str:
+        """Write one attempt (atomically, at once), then its preview, landmarks and truth.
+
+        The motion re-scan, when one was taken, is stored with the attempt whatever its status:
+        captured data is never dropped, and the reconstruction compares the two scans.
+        """
         assert self.writer is not None
         rng = scan.range
+        re_rng = None if rescan is None else rescan.range
         cap = ViewCapture(
             name=view.name, planned_angle_deg=view.angle_deg, measured_angle_deg=measured,
             range_counts=np.asarray(rng.counts, dtype=np.uint16), range_scale_mm=float(rng.scale_mm),
             range_offset_mm=float(rng.offset_mm), rgb=np.asarray(scan.rgb.pixels, dtype=np.uint8),
             scan_settings=rng.settings.as_dict(), quality=rep.to_dict(),
-            status=status, reason=reason, frame_sequence=int(rng.sequence))
+            status=status, reason=reason, frame_sequence=int(rng.sequence),
+            rescan_counts=None if re_rng is None else np.asarray(re_rng.counts, dtype=np.uint16),
+            rescan_scale_mm=None if re_rng is None else float(re_rng.scale_mm),
+            rescan_offset_mm=None if re_rng is None else float(re_rng.offset_mm))
         view_id = self.writer.add_view(cap)
         log.info("%s written: %s %s", view_id, status, reason)
         if status != "accepted":

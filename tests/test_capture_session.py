@@ -59,6 +59,11 @@ def test_full_session_over_the_pyusb_backend(tmp_path: Path) -> None:
         assert v.scan_settings["focus_mm"] == 1000.0
         rng = s.load_range_mm(v)
         assert np.isfinite(rng).mean() > 0.1 and 850 < np.nanmedian(rng) < 1000
+        # The motion re-scan is kept with the view: the same surface, within the noise.
+        again = s.load_rescan_mm(v)
+        assert v.rescan_file == f"views/{v.id}/rescan.png" and again is not None and again.shape == rng.shape
+        both = np.isfinite(rng) & np.isfinite(again)
+        assert both.mean() > 0.1 and np.median(np.abs(again - rng)[both]) < 0.3
         # Simulated operator clicks are stored, and agree with the frame's truth within the click noise.
         assert v.landmark_source == "simulated" and len(v.landmarks) >= 10
         truth = json.loads(s.path(f"truth/{v.id}.json").read_text())
@@ -84,6 +89,7 @@ def test_motion_during_a_scan_gives_an_automatic_retake(tmp_path: Path) -> None:
     s = read_session(out)
     first = s.view("front-1")
     assert first.status == "rejected" and first.reason.startswith("the subject moved")
+    assert all(s.load_rescan_mm(v) is not None for v in s.views)  # a rejected attempt keeps its re-scan too
     moved = first.quality["gates"]["motion"]["value"]
     assert 1.5 < moved < 4.5  # the subject moved 4 mm during the sweep; the face saw most of it
     assert s.view("front-2").quality["gates"]["motion"]["value"] < 0.5
@@ -98,6 +104,7 @@ def test_session_over_tcp(tmp_path: Path) -> None:
     s = read_session(tmp_path / "s")
     assert [v.id for v in s.accepted_views()] == ["front-1"]
     assert "motion" not in s.view("front-1").quality["gates"]  # no re-scan asked for
+    assert s.view("front-1").rescan_file is None and s.load_rescan_mm(s.view("front-1")) is None
 
 
 @pytest.mark.slow

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,12 +15,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from pipeline.errors import SessionFormatError
-from pipeline.session_format import SessionWriter, read_session, validate_session
+from pipeline.session_format import SessionWriter, ViewCapture, read_session, validate_session
 from tests.session_fixtures import SCALE_MM, make_session, plane_view
+
+SAMPLE_1_0 = Path(__file__).resolve().parent / "data" / "sample-session"  # written by format 1.0
+RESCAN_OFFSET_MM = 486.0
 
 
 def edit_manifest(root: Path, change: Callable[[dict[str, Any]], None]) -> None:
@@ -50,6 +57,72 @@ def test_round_trip(tmp_path: Path) -> None:
         assert v.landmark_source == "operator"
         assert v.measured_angle_deg == pytest.approx(v.planned_angle_deg + 0.002)
     assert s.calibration.axis_point_mm == (0.0, 0.0, 1000.0)
+
+
+def rescan_counts(cap: ViewCapture) -> NDArray[np.uint16]:
+    """A re-scan of ``cap``'s plane: the same depths at RESCAN_OFFSET_MM, ±2 counts of noise, another missing disc."""
+    rng = np.random.default_rng(99)
+    v, u = np.mgrid[0:200, 0:200]
+    shift = (cap.range_offset_mm - RESCAN_OFFSET_MM) / SCALE_MM
+    counts = np.where(cap.range_counts > 0, cap.range_counts + shift + rng.integers(-2, 3, (200, 200)), 0)
+    counts[(u - 150) ** 2 + (v - 40) ** 2 < 64] = 0
+    return counts.astype(np.uint16)
+
+
+def with_rescan(cap: ViewCapture) -> ViewCapture:
+    cap.rescan_counts, cap.rescan_offset_mm = rescan_counts(cap), RESCAN_OFFSET_MM  # scale: the primary's
+    return cap
+
+
+def rescan_session(root: Path) -> Path:
+    """right45-1 without a re-scan, front-1 (views[1]) with one."""
+    make_session(root, views=1)
+    with SessionWriter.open(root) as w:
+        w.add_view(with_rescan(plane_view("front", 0.0, 1)))
+    return root
+
+
+def test_rescan_round_trip(tmp_path: Path) -> None:
+    root = rescan_session(tmp_path / "s")
+    s = read_session(root)
+    assert s.manifest["format_version"] == "1.1"
+    plain, v = s.view("right45-1"), s.view("front-1")
+    assert "rescan" not in s.manifest["views"][0] and "views/right45-1/rescan.png" not in s.manifest["files"]
+    assert (plain.rescan_file, plain.rescan_shape, plain.rescan_scale_mm, plain.rescan_offset_mm) == (None,) * 4
+    assert s.load_rescan_mm(plain) is None
+    assert s.manifest["views"][1]["rescan"] == {
+        "file": "views/front-1/rescan.png", "width": 200, "height": 200, "sample": "uint16",
+        "scale_mm": SCALE_MM, "offset_mm": RESCAN_OFFSET_MM, "missing_value": 0}
+    assert v.rescan_file in s.manifest["files"]
+    assert (v.rescan_shape, v.rescan_scale_mm, v.rescan_offset_mm) == ((200, 200), SCALE_MM, RESCAN_OFFSET_MM)
+    cap = with_rescan(plane_view("front", 0.0, 1))
+    assert cap.rescan_counts is not None
+    stored = cv2.imread(str(s.path(v.rescan_file)), cv2.IMREAD_UNCHANGED)
+    assert stored.dtype == np.uint16 and np.array_equal(stored, cap.rescan_counts)  # lossless, sample for sample
+    mm = s.load_rescan_mm(v)
+    assert mm is not None and mm.dtype == np.float32 and mm.shape == (200, 200)
+    valid = cap.rescan_counts > 0
+    assert np.isnan(mm[~valid]).all() and not np.isnan(mm[valid]).any()
+    np.testing.assert_array_equal(mm[valid], np.float32(RESCAN_OFFSET_MM + SCALE_MM * cap.rescan_counts[valid]))
+    both = valid & (cap.range_counts > 0)
+    assert np.abs(mm - s.load_range_mm(v))[both].max() <= 2 * SCALE_MM + 1e-4  # the same plane, ±2 counts
+    assert np.array_equal(s.load_range_counts(v), cap.range_counts)
+
+
+def test_format_1_0_session_reads_and_a_rescan_added_on_resume_makes_it_1_1(tmp_path: Path) -> None:
+    s = read_session(SAMPLE_1_0)
+    assert s.manifest["format_version"] == "1.0" and len(s.views) == 3
+    for v in s.views:
+        assert (v.rescan_file, v.rescan_shape, v.rescan_scale_mm, v.rescan_offset_mm) == (None,) * 4
+        assert s.load_rescan_mm(v) is None and s.load_range_mm(v).shape == (200, 200)
+    root = shutil.copytree(SAMPLE_1_0, tmp_path / "s")
+    with SessionWriter.open(root) as w:
+        w.add_view(dataclasses.replace(plane_view("front", 0.0, 5), status="rejected"))
+        assert w.manifest["format_version"] == "1.0"  # nothing of 1.1 in it yet
+        w.add_view(dataclasses.replace(with_rescan(plane_view("front", 0.0, 6)), status="rejected"))
+    s = read_session(root)
+    assert s.manifest["format_version"] == "1.1"
+    assert s.load_rescan_mm(s.view("front-2")) is None and s.load_rescan_mm(s.view("front-3")) is not None
 
 
 def test_attachments_provenance_and_unknown_fields_survive_rewrite(tmp_path: Path) -> None:
@@ -214,6 +287,40 @@ def test_two_accepted_views_of_one_name_refused(tmp_path: Path) -> None:
     root = make_session(tmp_path / "s")
     edit_manifest(root, lambda m: m["views"][2].update(name="front"))
     expect_error(root, "a second accepted view named 'front'")
+
+
+def _drop_rescan_file_entry(m: dict[str, Any]) -> None:
+    del m["files"]["views/front-1/rescan.png"]
+
+
+def _point_rescan_at_other_view(m: dict[str, Any]) -> None:
+    m["views"][1]["rescan"]["file"] = "views/right45-1/range.png"
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (_drop_rescan_file_entry, "views[1] (front-1): rescan file views/front-1/rescan.png is not listed in files"),
+    (lambda m: m["views"][1]["rescan"].update(width=100),
+     "views[1] (front-1): rescan is 100x200 but must be the range size (200x200)"),
+    (_point_rescan_at_other_view,
+     "views[1] (front-1): rescan file views/right45-1/range.png is outside the view folder views/front-1"),
+    (lambda m: m["views"][1]["rescan"].pop("scale_mm"), "views[1].rescan: 'scale_mm' is a required property"),
+])
+def test_bad_rescan_record_is_named(tmp_path: Path, change: Callable[[dict[str, Any]], None], message: str) -> None:
+    root = rescan_session(tmp_path / "s")
+    edit_manifest(root, change)
+    expect_error(root, message)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((200, 200), np.float32), np.zeros((100, 200), np.uint16),
+                                 np.zeros((200, 200, 1), np.uint16)])
+def test_writer_rejects_bad_rescan(tmp_path: Path, bad: NDArray[Any]) -> None:
+    root = make_session(tmp_path / "s", views=0)
+    cap = plane_view("front", 0.0, 1)
+    cap.rescan_counts = bad
+    with SessionWriter.open(root) as w, pytest.raises(
+            SessionFormatError, match=r"^view front: rescan must be uint16 \(200, 200\) like the range, got"):
+        w.add_view(cap)
+    assert read_session(root).views == [] and not any((root / "views").iterdir())
 
 
 def test_writer_rejects_bad_arrays(tmp_path: Path) -> None:

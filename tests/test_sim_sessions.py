@@ -6,6 +6,7 @@ import dataclasses
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -21,12 +22,14 @@ from station.cmd_capture import run_capture
 from station.config import StationConfig
 from station.progress import OperatorUI
 
+SESSION_OPTIONS: dict[str, Any] = {"seed": 31, "landmark_noise_px": 0.0, "calibration_error": 1.0,
+                                   "nominal_calibration": True, "motion_mm": 1.0}
+
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SessionTruth]:
     root = tmp_path_factory.mktemp("sim") / "session"
-    truth = write_simulated_session(root, seed=31, landmark_noise_px=0.0, calibration_error=1.0,
-                                    nominal_calibration=True, motion_mm=1.0)
+    truth = write_simulated_session(root, **SESSION_OPTIONS)
     return root, truth
 
 
@@ -78,6 +81,39 @@ def test_truth_round_trips(session: tuple[Path, SessionTruth]) -> None:
     assert np.allclose(loaded.vertices_model, apply(truth.T_model_from_head, truth.vertices_head))
 
 
+def test_rescans_are_stored_and_leave_the_primary_scans_as_without_them(
+        session: tuple[Path, SessionTruth], tmp_path: Path) -> None:
+    root, truth = session
+    plain_truth = write_simulated_session(tmp_path / "plain", **SESSION_OPTIONS, rescan=False)
+    s, plain = read_session(root), read_session(tmp_path / "plain")
+    loaded, plain_loaded = load_truth(s), load_truth(plain)
+    assert [v.id for v in plain.views] == [v.id for v in s.views]
+    for v in s.views:
+        pv, vt = plain.view(v.id), truth.views[v.id]
+        # rescan=False: no re-scan, and no re-scan spikes in the truth (like a truth file from before re-scans)
+        assert pv.rescan_file is None and plain.load_rescan_mm(pv) is None
+        assert plain_truth.views[v.id].rescan_spike_mask is None and plain_loaded.views[v.id].rescan_spike_mask is None
+        # the primary scans come from their own random stream: the same bytes with or without re-scans
+        for rel in (v.range_file, v.rgb_file):
+            assert s.path(rel).read_bytes() == plain.path(rel).read_bytes(), rel
+        assert vt.spike_mask is not None and np.array_equal(vt.spike_mask, plain_truth.views[v.id].spike_mask)
+        assert v.rescan_file == f"views/{v.id}/rescan.png"
+        assert (v.rescan_scale_mm, v.rescan_offset_mm) == (v.range_scale_mm, v.range_offset_mm)
+        r, again = s.load_range_mm(v), s.load_rescan_mm(v)
+        assert again is not None
+        seen = np.isfinite(r)
+        assert np.array_equal(seen, np.isfinite(again))  # the same pose: the same samples are seen
+        d = np.abs(again - r)
+        assert (d[seen] > 0).mean() > 0.5  # independent noise…
+        assert np.median(d[seen]) < 0.3 and (d[seen] < 1.0).mean() > 0.9  # …of the same surface
+        spikes = vt.rescan_spike_mask
+        assert spikes is not None and spikes.any() and not np.array_equal(spikes, vt.spike_mask)
+        lv = loaded.views[v.id].rescan_spike_mask
+        assert lv is not None and np.array_equal(lv, spikes)
+        # a difference beyond the noise is a spike of one scan or the other
+        assert (seen & (d > 1.0) & ~(spikes | vt.spike_mask)).sum() <= 0.002 * seen.sum()
+
+
 def test_existing_session_is_not_overwritten_and_truthless_session_is_refused(
         session: tuple[Path, SessionTruth], tmp_path: Path) -> None:
     root, _ = session
@@ -113,7 +149,7 @@ def test_load_truth_reads_the_json_truth_of_station_capture_simulate(tmp_path: P
         doc = json.loads(s.path(f"truth/{v.id}.json").read_text())
         assert np.array_equal(vt.T_scanner_from_head, np.array(doc["T_scanner_from_head"]))
         assert vt.table_angle_deg == pytest.approx(v.measured_angle_deg, abs=0.05)
-        assert vt.spike_mask is None and vt.true_depth_mm is None  # not in the compact JSON
+        assert vt.spike_mask is None and vt.true_depth_mm is None and vt.rescan_spike_mask is None  # not in the JSON
         # the rebuilt subject is the captured one: its 3-D landmarks land on the true projections
         names = sorted(vt.landmarks_px)
         P = apply(vt.T_scanner_from_head, np.array([truth.landmarks_head[n] for n in names]))
