@@ -115,6 +115,23 @@ def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> 
     assert bins["2.0-3.0"]["removed_fraction"] >= 0.97 and bins["3.0-5.0"]["removed_fraction"] >= 0.97
 
 
+def test_the_rescan_finds_spikes_a_single_scan_misses(
+        run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]], tmp_path: Path) -> None:
+    root, truth, res, acc = run
+    fig = res.report["figures"]
+    for view, r in fig["rescan"].items():
+        assert r["used"], (view, r)
+        assert 0 < r["replaced"] == fig["spikes"][view]["rescan_replaced"] <= fig["spikes"][view]["removed"]
+        assert r["averaged"] > 0.8 * fig["range_mesh"][view]["samples"]
+    single = reconstruct(read_session(root), tmp_path, config_from_dict(
+        {"rescan": {"enabled": False}, "report_images": False, "reduction_figures": False}), use_cache=False)
+    assert not any(r["used"] for r in single.report["figures"]["rescan"].values())
+    alone = bench.spike_figures(single, truth, root)
+    with_rescan = acc["spikes"]
+    assert with_rescan["removed"] > alone["removed"]
+    assert with_rescan["good_removed_fraction"] < 0.01
+
+
 def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     res = run[2]
     red = res.report["figures"]["reduce"]
@@ -148,7 +165,7 @@ def test_outputs_and_report(run: tuple[Path, SessionTruth, ReconResult, dict[str
                  "report.json", "report.md"):
         assert (out / name).is_file(), name
     rep = json.loads((out / "report.json").read_text())
-    for stage in ("range_mesh", "spikes", "registration", "merge", "edit", "reduce", "texture"):
+    for stage in ("rescan", "range_mesh", "spikes", "registration", "merge", "edit", "reduce", "texture"):
         assert stage in rep["figures"]
     assert {p["stage"] for p in rep["provenance"]} >= {"registration", "freespace", "merge", "edit", "reduce",
                                                         "texture"}
@@ -206,7 +223,7 @@ def test_changed_parameter_recomputes_only_downstream(
     cfg = config_from_dict({"reduce": {"reduction": 0.6}, "report_images": False})
     again = reconstruct(read_session(root), res.out_dir, cfg)
     cached = {p["stage"]: p["cached"] for p in again.report["provenance"]}
-    assert all(cached[k] for k in cached if k.startswith(("rangemesh", "spikes")))
+    assert all(cached[k] for k in cached if k.startswith(("rescan", "rangemesh", "spikes")))
     assert cached["registration"] and cached["merge"] and cached["edit"]
     assert not cached["reduce"] and not cached["texture"]
     assert abs(again.report["figures"]["reduce"]["reduction"] - 0.6) < 0.01

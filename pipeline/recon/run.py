@@ -40,6 +40,7 @@ from pipeline.recon.outputs import ply_bytes
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
 from pipeline.recon.register import IcpView, Registration, RegistrationConfig, prepare_icp_view, register
+from pipeline.recon.rescan import RescanConfig, RescanResult, combine_rescan, with_means
 from pipeline.recon.spikes import SpikeConfig, SpikeResult, remove_spikes
 from pipeline.recon.texture import TextureConfig, TextureResult, ViewImage, build_texture
 from pipeline.session_format import Session
@@ -56,6 +57,7 @@ class ReconConfig:
     """Per-stage parameters (docs/reconstruction.md). ``views``: the views a session must have."""
 
     views: tuple[str, ...] = ("right45", "front", "left45")
+    rescan: RescanConfig = field(default_factory=RescanConfig)
     range_mesh: RangeMeshConfig = field(default_factory=RangeMeshConfig)
     spikes: SpikeConfig = field(default_factory=SpikeConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
@@ -123,6 +125,8 @@ class ViewInput:
     landmarks: dict[str, tuple[float, float]]
     range_sha: str
     rgb_sha: str
+    rescan_mm: NDArray[np.float32] | None = None  # the view's re-scan (same pose), if the session has one
+    rescan_sha: str = ""
 
 
 def load_views(session: Session, config: ReconConfig) -> list[ViewInput]:
@@ -137,10 +141,13 @@ def load_views(session: Session, config: ReconConfig) -> list[ViewInput]:
         try:
             rng = session.load_range_mm(rec)
             rgb = session.load_rgb(rec)
+            rescan = session.load_rescan_mm(rec)
         except (SessionFormatError, OSError, ValueError) as exc:
             raise ViewDataError(f"view {name} ({rec.id}): cannot read its images: {exc}") from exc
         if rng.shape != (200, 200) or rgb.shape != (400, 400, 3):
             raise ViewDataError(f"view {name}: range {rng.shape} / RGB {rgb.shape}, expected 200×200 and 400×400×3")
+        if rescan is not None and rescan.shape != rng.shape:
+            raise ViewDataError(f"view {name}: re-scan {rescan.shape}, expected {rng.shape} like its scan")
         if np.isfinite(rng).sum() < 500:
             raise ViewDataError(f"view {name}: only {int(np.isfinite(rng).sum())} range samples; the scan saw "
                                 "nothing — retake it")
@@ -149,7 +156,8 @@ def load_views(session: Session, config: ReconConfig) -> list[ViewInput]:
                                 f"{config.registration.min_landmarks} are needed; place them in `station session`")
         out.append(ViewInput(name, rec.id, float(rec.measured_angle_deg), rng, rgb,
                              {k: (float(u), float(v)) for k, (u, v) in rec.landmarks.items()},
-                             session.file_sha256(rec.range_file), session.file_sha256(rec.rgb_file)))
+                             session.file_sha256(rec.range_file), session.file_sha256(rec.rgb_file), rescan,
+                             "" if rec.rescan_file is None else session.file_sha256(rec.rescan_file)))
     if config.registration.reference not in config.views:
         raise ConfigError(f"reference view {config.registration.reference} is not among the views")
     return out
@@ -213,14 +221,21 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     spike_masks: dict[str, NDArray[np.bool_]] = {}
     spike_excluded: dict[str, NDArray[np.bool_]] = {}
     raw_meshes: dict[str, RangeMesh] = {}  # before the spike stage: the free-space stage may put samples back
-    figures["range_mesh"], figures["spikes"] = {}, {}
+    replaced: dict[str, NDArray[np.bool_]] = {}  # scan samples in front of their re-scan: spikes
+    figures["rescan"], figures["range_mesh"], figures["spikes"] = {}, {}, {}
     for v in views:
-        rm, k1, _ = timed("range_mesh", lambda v=v: cache.run(
-            f"rangemesh_{v.name}", cfg.range_mesh, {"range": v.range_sha, "calibration": cal_hash},
-            lambda: range_to_mesh(v.range_mm, K, cfg.range_mesh)))
-        sr, k2, _ = timed("spikes", lambda rm=rm, k1=k1, v=v: cache.run(
+        cr, k0, _ = timed("rescan", lambda v=v: cache.run(
+            f"rescan_{v.name}", cfg.rescan, {"range": v.range_sha, "rescan": v.rescan_sha},
+            lambda: combine_rescan(v.range_mm, v.rescan_mm, cfg.rescan)))
+        assert isinstance(cr, RescanResult)
+        replaced[v.name] = cr.replaced
+        figures["rescan"][v.name] = cr.figures
+        rm, k1, _ = timed("range_mesh", lambda v=v, cr=cr, k0=k0: cache.run(
+            f"rangemesh_{v.name}", cfg.range_mesh, {"rescan": k0, "calibration": cal_hash},
+            lambda: range_to_mesh(cr.range_mm, K, cfg.range_mesh)))
+        sr, k2, _ = timed("spikes", lambda rm=rm, k1=k1, v=v, cr=cr: cache.run(
             f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1, "rgb": v.rgb_sha},
-            lambda: remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb)))
+            lambda: with_means(remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb), cr.mean_mm, cfg.range_mesh)))
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
         raw_meshes[v.name] = rm
@@ -259,7 +274,10 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         # with samples put back, the free-space stage's list is complete
         spike_excluded[n] = (fs.excluded[n] if fs.restored[n].any() else spike_excluded[n] | fs.excluded[n]) \
             & ~spike_masks[n]
-        figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),  # stage 2 or free space
+        spike_masks[n] |= replaced[n]
+        spike_excluded[n] &= ~spike_masks[n]
+        figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),  # re-scan, stage 2 or free space
+                                     "rescan_replaced": int(replaced[n].sum()),
                                      "free_space_removed": int(fs.removed[n].sum()),
                                      "free_space_refilled": fs.refilled[n],
                                      "confirmed_restored": int(fs.restored[n].sum())})

@@ -361,19 +361,21 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
     return out
 
 
-def benchmark_session(root: Path, seed: int) -> SessionTruth:
-    """Subject ``seed``'s main session: 0.1 mm depth noise, spikes, 1 px clicks, 0.3 mm wrinkle."""
-    return write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3)
+def benchmark_session(root: Path, seed: int, rescan: bool = True) -> SessionTruth:
+    """Subject ``seed``'s main session: 0.1 mm depth noise, spikes, 1 px clicks, 0.3 mm wrinkle, and
+    each view's re-scan as the station takes it (``rescan=False``: single scans, the same primary scans)."""
+    return write_simulated_session(root, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.0, wrinkle_depth_mm=0.3,
+                                   rescan=rescan)
 
 
-def spikes_only(seeds: list[int], work: Path) -> dict[str, Any]:
+def spikes_only(seeds: list[int], work: Path, rescan: bool = True) -> dict[str, Any]:
     """The spike figures alone over many subjects (each main session reconstructed without report
     images and reduction figures): per subject and their spread."""
     subs: dict[str, Any] = {}
     cfg = ReconConfig(report_images=False, reduction_figures=False)
     for seed in seeds:
         root = work / f"s{seed}"
-        truth = benchmark_session(root, seed)
+        truth = benchmark_session(root, seed, rescan)
         res = reconstruct(read_session(root), work / f"out{seed}", cfg, use_cache=False)
         f = spike_figures(res, truth, root)
         subs[str(seed)] = {k: f[k] for k in ("injected", "removed", "removed_fraction", "good", "good_removed",
@@ -395,9 +397,9 @@ def pooled_spikes(figures: list[dict[str, Any]]) -> dict[str, float]:
     return {"removed_pooled": rate("removed", "injected"), "good_removed_pooled": rate("good_removed", "good")}
 
 
-def run_subject(seed: int, work: Path, cfg: ReconConfig) -> dict[str, Any]:
+def run_subject(seed: int, work: Path, cfg: ReconConfig, rescan: bool = True) -> dict[str, Any]:
     root = work / f"s{seed}"
-    truth = benchmark_session(root, seed)
+    truth = benchmark_session(root, seed, rescan)
     session = read_session(root)
     t0 = time.perf_counter()
     res = reconstruct(session, work / f"out{seed}", cfg, use_cache=False)
@@ -672,10 +674,12 @@ def main() -> None:
     ap.add_argument("--ablation", action="store_true", help="print the figures behind the method choices")
     ap.add_argument("--spikes-only", action="store_true",
                     help="only the spike figures, e.g. over many subjects never tuned on (--seeds 101 … 140)")
+    ap.add_argument("--no-rescan", action="store_true",
+                    help="main sessions without the views' re-scans (single scans, as before format 1.1)")
     args = ap.parse_args()
     if args.spikes_only:
         with tempfile.TemporaryDirectory() as tmp:
-            json.dump(spikes_only(args.seeds, Path(tmp)), sys.stdout, indent=1)
+            json.dump(spikes_only(args.seeds, Path(tmp), not args.no_rescan), sys.stdout, indent=1)
         print()
         return
     if args.ablation:
@@ -687,7 +691,7 @@ def main() -> None:
     out: dict[str, Any] = {"subjects": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
-            out["subjects"][str(seed)] = run_subject(seed, Path(tmp), cfg)
+            out["subjects"][str(seed)] = run_subject(seed, Path(tmp), cfg, not args.no_rescan)
     subs = list(out["subjects"].values())
 
     def worst(path: list[str]) -> float:
