@@ -106,8 +106,8 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # the 0.99, reached on subjects 1-3 (this one: 0.9904) but not on every
-    # held-out subject (docs/reconstruction.md)
+    # the 0.99 (this one, with its re-scans: 1.0 at 0.0071 good removed; single scans 0.9928 at
+    # 0.0089), not reached on every subject (docs/reconstruction.md)
     assert s["removed_fraction"] >= 0.99
     assert s["good_removed_fraction"] < 0.01
     # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
@@ -129,7 +129,8 @@ def test_the_rescan_finds_spikes_a_single_scan_misses(
     alone = bench.spike_figures(single, truth, root)
     with_rescan = acc["spikes"]
     assert with_rescan["removed"] > alone["removed"]
-    assert with_rescan["good_removed_fraction"] < 0.01
+    # and removes fewer good samples: two scans that agree need a spike's margin (SpikeConfig.confirmed_mm)
+    assert with_rescan["good_removed"] < alone["good_removed"]
 
 
 def test_reduction(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:

@@ -59,6 +59,7 @@ def test_agreeing_samples_have_a_mean_with_lower_noise() -> None:
     assert after == pytest.approx(before / np.sqrt(2), rel=0.05)
     assert r.figures["difference_sigma_mm"] == pytest.approx(0.1 * np.sqrt(2), rel=0.05)
     np.testing.assert_array_equal(r.range_mm[good], z1[good])  # the spike stage judges the scan itself
+    np.testing.assert_array_equal(r.agreed, np.isfinite(r.mean_mm))
     assert np.isnan(combine_rescan(z1, z2, RescanConfig(average=False)).mean_mm).all()
 
 
@@ -124,7 +125,7 @@ def test_no_rescan_or_disabled_or_too_little_in_common_keeps_the_scan() -> None:
                    (combine_rescan(z1, z2[:100], RescanConfig()), "re-scan is")):
         assert not r.figures["used"] and why in r.figures["why"]
         np.testing.assert_array_equal(r.range_mm, z1)
-        assert not r.replaced.any()
+        assert not r.replaced.any() and not r.agreed.any()
 
 
 def test_simulated_scan_pairs_find_the_scans_spikes() -> None:

@@ -45,6 +45,28 @@ def test_crease_line_away_from_edges_needs_a_wide_margin() -> None:
     assert np.abs(r.mesh.points[..., 2][spikes] - (z[spikes] + 1.5)).max() < 0.4
 
 
+def test_a_sample_the_rescan_confirms_needs_a_spikes_margin() -> None:
+    """One-pixel bumps 0.5 mm proud (fine relief, over the 5×5 test's 0.4 mm) are flagged in a single
+    scan but stay where the re-scan confirms them; 1.2 mm spikes repeated in the re-scan at a like
+    offset (confirmed too) are still removed."""
+    z = sphere_depth()
+    rng = np.random.default_rng(12)
+    zn = z + rng.normal(0, 0.03, z.shape)
+    bumps = np.zeros(z.shape, dtype=bool)
+    spikes = np.zeros(z.shape, dtype=bool)
+    bumps[60:141:10, 85] = True
+    spikes[60:141:10, 115] = True
+    zn[bumps] -= 0.5
+    zn[spikes] -= 1.2
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    single = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig())
+    assert single.removed[bumps].all() and single.removed[spikes].all()
+    confirmed = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), confirmed=np.isfinite(zn))
+    assert not confirmed.removed[bumps].any()
+    assert confirmed.removed[spikes].all()
+    assert not confirmed.removed[~spikes].any()
+
+
 def two_views_with_a_strip() -> tuple[dict[str, RangeMesh], dict[str, np.ndarray], np.ndarray, np.ndarray,
                                        np.ndarray]:
     """A sphere seen from the front and from 30° to the side; the side view has lost everything in

@@ -16,7 +16,8 @@ organized grid, pixel by pixel (d = re-scan − scan depth, mm along scanner +Z)
 The spike stage judges the scan with its spikes replaced, not the means: averaging a sample with a
 repeated spike at its pixel, or a sample's neighbours, moves the evidence the spike tests were
 made for (over subjects 101–110 judging the means removed 99.48 % of the spikes and 0.92 % of the
-good samples, judging the scan 99.63 % and 0.86 %). The samples it keeps then take the mean
+good samples, judging the scan 99.63 % and 0.86 %). It asks a larger margin of the samples both
+scans agree on (``agreed``; `SpikeConfig.confirmed_mm`). The samples it keeps then take the mean
 (``with_means``).
 
 T = max(``min_mm``, ``k_sigma`` · σ_d), σ_d the robust spread (1.4826 · MAD) of d over the view.
@@ -62,11 +63,13 @@ class RescanConfig:
 class RescanResult:
     """range_mm: (H, W) the scan's depth (mm along scanner +Z, NaN missing) with the re-scan's samples
     where the scan's were in front of them, the scan's own when the re-scan was not used; replaced:
-    (H, W) those scan samples (spikes); mean_mm: (H, W) the two scans' mean where they agree, NaN
-    elsewhere and when not averaging; figures: what the report shows."""
+    (H, W) those scan samples (spikes); agreed: (H, W) the samples both scans agree on (none when the
+    re-scan was not used); mean_mm: (H, W) the two scans' mean there, NaN elsewhere and when not
+    averaging; figures: what the report shows."""
 
     range_mm: F64
     replaced: BoolGrid
+    agreed: BoolGrid
     mean_mm: F64
     figures: dict[str, Any] = field(default_factory=dict)
 
@@ -95,7 +98,8 @@ def combine_rescan(range_mm: NDArray[np.floating], rescan_mm: NDArray[np.floatin
     z1 = np.asarray(range_mm, dtype=np.float64)
 
     def unused(why: str, figures: dict[str, Any] | None = None) -> RescanResult:
-        return RescanResult(z1.copy(), np.zeros(z1.shape, dtype=bool), np.full(z1.shape, np.nan),
+        none = np.zeros(z1.shape, dtype=bool)
+        return RescanResult(z1.copy(), none, none.copy(), np.full(z1.shape, np.nan),
                             {**(figures or {}), "used": False, "why": why})
 
     if rescan_mm is None or not config.enabled:
@@ -122,7 +126,7 @@ def combine_rescan(range_mm: NDArray[np.floating], rescan_mm: NDArray[np.floatin
     mean = np.full(z1.shape, np.nan)
     if config.average:
         mean[agree] = 0.5 * (z1[agree] + z2[agree])
-    return RescanResult(z, replaced, mean, {**figures, "used": True, "replaced": int(replaced.sum()),
+    return RescanResult(z, replaced, agree, mean, {**figures, "used": True, "replaced": int(replaced.sum()),
                                             "averaged": int(agree.sum()) if config.average else 0,
                                             "rescan_spikes": int((both & (d < -T)).sum())})
 

@@ -84,7 +84,8 @@ class SpikeConfig:
     nearly straight grid line through it (curvature term below ``interior_curvature_mm``,
     `nearest_straight_line`) by more than ``interior_line_mm`` (instead of ``crease_interior_mm``),
     provided it is also in front of its 3×3 median and of its 5×5 fit by ``interior_factor``
-    thresholds.
+    thresholds; confirmed_mm: a sample its view's re-scan confirms (`RescanResult.agreed`) is a
+    spike only when in front of its 5×5 fit by more than this.
     """
 
     radius_px: int = 2
@@ -111,6 +112,10 @@ class SpikeConfig:
     interior_line_mm: float = 0.6
     interior_curvature_mm: float = 0.3
     interior_factor: float = 0.2
+    # two scans agreeing within the re-scan's threshold leave only a spike repeated at the pixel
+    # with a like offset, and a spike stands 1 mm or more in front; most of what the rules flag
+    # there is surface the 5×5 fit or a grid line does not follow (creases, silhouettes)
+    confirmed_mm: float = 0.6
 
 
 @dataclass
@@ -294,13 +299,14 @@ def reflectance_contrast(rgb: NDArray[np.uint8], valid: BoolGrid) -> F64:
 
 
 def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig,
-                  rgb: NDArray[np.uint8] | None = None) -> SpikeResult:
+                  rgb: NDArray[np.uint8] | None = None, confirmed: BoolGrid | None = None) -> SpikeResult:
     """Stage 2. Returns the corrected mesh and which samples were removed as spikes.
 
     rgb: the view's registered RGB image (400×400×3), if at hand: where it shows no reflectance
     edge, a marginal verdict needs the 3×3 median's agreement. Samples in no triangle of the input
     mesh (silhouettes, islands of one) are not judged: they are not surface and stay out of the
-    output mesh (``excluded``).
+    output mesh (``excluded``). confirmed: (H, W) samples the view's re-scan agrees with
+    (``SpikeConfig.confirmed_mm``).
     """
     pts = mesh.points
     z = pts[..., 2]
@@ -328,6 +334,7 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     # creases and silhouettes, where the spikes are: the 5×5 surface cannot follow a one-pixel groove
     # or ridge, the straightest grid line through the sample can (with a small margin only next to an
     # edge: elsewhere that margin flags fine relief and finds almost no spike)
+    surface = fit.pred.copy()  # the 5×5 fits, before the grid lines replace some
     line, curv = crease_prediction(np.where(valid & ~flagged, z, np.nan))
     edge = edge_samples(z, config.edge_jump_mm)
     margin = np.where(edge, config.crease_mm, config.crease_interior_mm)
@@ -356,6 +363,8 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
                  & (nearest - z > config.interior_line_mm) & (med - z > 0.0)
                  & (fit.pred - z > config.interior_factor * thr))
         flagged |= inner
+    if confirmed is not None:
+        flagged &= ~(confirmed & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
