@@ -84,8 +84,8 @@ class SpikeConfig:
     nearly straight grid line through it (curvature term below ``interior_curvature_mm``,
     `nearest_straight_line`) by more than ``interior_line_mm`` (instead of ``crease_interior_mm``),
     provided it is also in front of its 3×3 median and of its 5×5 fit by ``interior_factor``
-    thresholds; confirmed_mm: a sample its view's re-scan confirms (`RescanResult.agreed`) is a
-    spike only when in front of its 5×5 fit by more than this.
+    thresholds; confirmed_mm: a sample its view's re-scan confirms (`RescanResult.agreed`) and that
+    has no missing 8-neighbour is a spike only when in front of its 5×5 fit by more than this.
     """
 
     radius_px: int = 2
@@ -364,7 +364,9 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
                  & (fit.pred - z > config.interior_factor * thr))
         flagged |= inner
     if confirmed is not None:
-        flagged &= ~(confirmed & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
+        # beside a missing sample the 5×5 fit extrapolates across the gap: not a measure there
+        border = ndimage.binary_dilation(~valid, np.ones((3, 3))) & valid
+        flagged &= ~(confirmed & ~border & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
