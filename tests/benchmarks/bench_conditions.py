@@ -2,14 +2,15 @@
 benchmark's session (0.1 mm depth noise at 1000 mm, the turntable axis at 1000 mm, a 24° field of
 view, three views, 1 px clicks, no head motion, the true calibration) when one of them changes.
 Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_conditions.py [--seeds 201 202]
-[--conditions base axis1300 …]``.
+[--conditions base axis1300 …] [--no-rescan]``.
 
 Each condition changes one thing (a condition's focus follows its axis distance, as the station's
 focus gate asks). Per condition and subject: the worst view's landmark and ICP pose errors
 (translation taken at the face: 100 mm in front of the axis), the merged face's RMS and p99 and the
 filled patches' RMS against the truth, interior holes, the spike figures, the texture's worst PSNR,
 and the in-process `reconstruct` time; ``worst`` is the worst over the subjects. Subjects 201 and
-up were never used to choose a method or threshold.
+up were never used to choose a method or threshold. Each view has its re-scan, as the station takes
+it (``--no-rescan``: single scans).
 """
 
 from __future__ import annotations
@@ -52,12 +53,12 @@ WORST_KEYS = ("landmark_rotation_deg", "landmark_translation_mm", "icp_rotation_
               "face_triangles_untextured", "wall_s")
 
 
-def run_condition(name: str, seed: int, work: Path) -> dict[str, Any]:
+def run_condition(name: str, seed: int, work: Path, rescan: bool = True) -> dict[str, Any]:
     """One subject under one condition: write the session, reconstruct it, score it."""
     kw: dict[str, Any] = {"noise_sigma_mm": 0.1, "landmark_noise_px": 1.0, "wrinkle_depth_mm": 0.3,
                           **CONDITIONS[name]}
     root = work / f"{name}-{seed}"
-    truth = write_simulated_session(root, seed=seed, **kw)
+    truth = write_simulated_session(root, seed=seed, rescan=rescan, **kw)
     cfg = ReconConfig(report_images=False, reduction_figures=False)
     if "views" in kw:
         cfg = dataclasses.replace(cfg, views=tuple(v for v, _ in kw["views"]))
@@ -86,11 +87,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[201, 202])
     ap.add_argument("--conditions", nargs="+", choices=sorted(CONDITIONS), default=list(CONDITIONS))
+    ap.add_argument("--no-rescan", action="store_true", help="single scans (no view keeps its re-scan)")
     args = ap.parse_args()
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.conditions:
-            subs = {str(s): run_condition(name, s, Path(tmp)) for s in args.seeds}
+            subs = {str(s): run_condition(name, s, Path(tmp), not args.no_rescan) for s in args.seeds}
             worst = {k: max(v[k] for v in subs.values()) for k in WORST_KEYS}
             rem = [v["spikes_removed"] for v in subs.values() if v["spikes_removed"] is not None]
             worst["spikes_removed"] = min(rem) if rem else None
