@@ -418,7 +418,7 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig, rescan: bool = True) ->
     fig["landmarks_1px_clicks"] = landmark_errors(res, truth)
     # the lifting's own error: exact clicks
     root0 = work / f"e{seed}"
-    truth0 = write_simulated_session(root0, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=0.0)
+    truth0 = write_simulated_session(root0, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=0.0, rescan=rescan)
     res0 = reconstruct(read_session(root0), work / f"oute{seed}", ReconConfig(report_images=False,
                                                                               reduction_figures=False),
                        use_cache=False)
@@ -426,7 +426,7 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig, rescan: bool = True) ->
     # landmark registration with head motion between views and 1 mm clicks (0.74 RGB px per axis)
     root1 = work / f"k{seed}"
     truth1 = write_simulated_session(root1, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=0.74,
-                                     motion_mm=2.0, motion_deg=1.5)
+                                     motion_mm=2.0, motion_deg=1.5, rescan=rescan)
     res1 = reconstruct(read_session(root1), work / f"outk{seed}", ReconConfig(report_images=False,
                                                                              reduction_figures=False),
                        use_cache=False)
@@ -438,7 +438,7 @@ def run_subject(seed: int, work: Path, cfg: ReconConfig, rescan: bool = True) ->
     # and with 1.5 px clicks (≈ 2 mm RMS along the surface)
     root2 = work / f"m{seed}"
     truth2 = write_simulated_session(root2, seed=seed, noise_sigma_mm=0.1, landmark_noise_px=1.5,
-                                     motion_mm=2.0, motion_deg=1.5)
+                                     motion_mm=2.0, motion_deg=1.5, rescan=rescan)
     res2 = reconstruct(read_session(root2), work / f"outm{seed}", ReconConfig(report_images=False,
                                                                              reduction_figures=False),
                        use_cache=False)
@@ -675,7 +675,7 @@ def main() -> None:
     ap.add_argument("--spikes-only", action="store_true",
                     help="only the spike figures, e.g. over many subjects never tuned on (--seeds 101 … 140)")
     ap.add_argument("--no-rescan", action="store_true",
-                    help="main sessions without the views' re-scans (single scans, as before format 1.1)")
+                    help="sessions without the views' re-scans (single scans, as before format 1.1)")
     args = ap.parse_args()
     if args.spikes_only:
         with tempfile.TemporaryDirectory() as tmp:
