@@ -36,17 +36,20 @@ F64 = NDArray[np.float64]
 class EditConfig:
     """min_island_mm2: components smaller than this area are removed; gap_mm: gaps up to about twice
     this wide are bridged; max_hole_mm2: larger holes are reported but still filled; fair_order:
-    2 = thin plate, 3 = Σ|∇Δr|² (measured worse); tension_mm: length beyond which a patch relaxes
-    to a membrane about its rim's quadric (0 = none); weak_data_weight: data-term weight per unit
+    2 = thin plate Σ(Δr)², 3 = Σ|∇Δr|² (curvature continuous with the rim); tension_mm: length
+    beyond which a patch relaxes to a membrane about its rim's quadric (0 = none);
+    weak_data_weight: data-term weight per unit
     of summed confidence for weak cells inside a hole (0 = ignore them); occluding_slope /
     occluding_max_mm2: see below (0 = off)."""
 
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
     max_hole_mm2: float = 4000.0
-    fair_order: int = 2
-    # tension length ℓ (mm): energy Σ(Δr)² + (h/ℓ)² Σ|∇(r − q)|² at grid step h, q the hole's rim
-    # quadric. The thin plate alone keeps the rim's slope (and its noise) across the whole hole
+    # order 3 against the thin plate (docs/reconstruction.md, 24 Dec): filled RMS lower on 40 of 42
+    # subjects with re-scans (36 of 42 with single scans), worst 0.436 -> 0.425 mm
+    fair_order: int = 3
+    # tension length ℓ (mm): energy Σ(Δr)² (Σ|∇Δr|² at order 3) + (h/ℓ)² Σ|∇(r − q)|² at grid step
+    # h, q the hole's rim quadric. The thin plate alone keeps the rim's slope (and its noise) across the whole hole
     # (clamped to the neck's slope it dipped below the unobserved chin-neck crease); the membrane
     # term bends a patch back to the rim's quadric beyond about ℓ from it. Measured on subjects
     # 1-12 (docs/reconstruction.md): 1.8-5.8 mm about equal, 0 (pure thin plate) worst; a pure
