@@ -606,7 +606,7 @@ def ablation(seed: int, work: Path) -> dict[str, Any]:
         "quadric, no fade-in": {"merge": {"taper_cells": 1.0}},
         "quadric, 5x5 fit only": {"merge": {"smooth_lo": 1e8, "smooth_hi": 1e9}},
         "quadric, grid 0.8 mm": {"merge": {"spacing_mm": 0.8}}, "quadric, grid 1.3 mm": {"merge": {"spacing_mm": 1.3}},
-        "quadric, fill fairing order 3": {"edit": {"fair_order": 3}},
+        "quadric, fill fairing order 2 (thin plate)": {"edit": {"fair_order": 2}},
         "quadric, fill ignores weak cells": {"edit": {"weak_data_weight": 0.0}},
         "quadric, fill weak-data weight 10": {"edit": {"weak_data_weight": 10.0}},
         "quadric, weak border cells trimmed": {"edit": {"weak_border": False}},
