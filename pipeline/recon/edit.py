@@ -38,9 +38,8 @@ class EditConfig:
     this wide are bridged; max_hole_mm2: larger holes are reported but still filled; fair_order:
     2 = thin plate Σ(Δr)², 3 = Σ|∇Δr|² (curvature continuous with the rim); tension_mm: length
     beyond which a patch relaxes to a membrane about its rim's quadric (0 = none);
-    weak_data_weight: data-term weight per unit
-    of summed confidence for weak cells inside a hole (0 = ignore them); occluding_slope /
-    occluding_max_mm2: see below (0 = off)."""
+    weak_data_weight: data-term weight per unit of summed confidence for weak cells inside a hole
+    (0 = ignore them); occluding_slope / occluding_max_mm2: see below (0 = off)."""
 
     min_island_mm2: float = 150.0
     gap_mm: float = 2.5
@@ -48,12 +47,13 @@ class EditConfig:
     # order 3 against the thin plate (docs/reconstruction.md, 24 Dec): filled RMS lower on 40 of 42
     # subjects with re-scans (36 of 42 with single scans), worst 0.436 -> 0.425 mm
     fair_order: int = 3
-    # tension length ℓ (mm): energy Σ(Δr)² (Σ|∇Δr|² at order 3) + (h/ℓ)² Σ|∇(r − q)|² at grid step
-    # h, q the hole's rim quadric. The thin plate alone keeps the rim's slope (and its noise) across the whole hole
-    # (clamped to the neck's slope it dipped below the unobserved chin-neck crease); the membrane
-    # term bends a patch back to the rim's quadric beyond about ℓ from it. Measured on subjects
-    # 1-12 (docs/reconstruction.md): 1.8-5.8 mm about equal, 0 (pure thin plate) worst; a pure
-    # membrane loses the curvature near the rim
+    # tension length ℓ (mm): energy Σ(Δr)² (Σ|∇Δr|² at order 3) + (h/ℓ)² Σ|∇(r − q)|² at grid
+    # step h, q the hole's rim quadric. The thin plate alone keeps the rim's slope (and its noise)
+    # across the whole hole (clamped to the neck's slope it dipped below the unobserved chin-neck
+    # crease); the membrane term bends a patch back to the rim's quadric beyond about ℓ from it.
+    # Measured on subjects 1-12 with the thin plate (docs/reconstruction.md): 1.8-5.8 mm about
+    # equal, 0 (pure thin plate) worst; a pure membrane loses the curvature near the rim. With
+    # order 3 (24 Dec, 42 subjects, one-off) 2.0 and 4.5 mm were both worse than 3
     tension_mm: float = 3.0
     # × summed confidence: how firmly a patch follows weak measurements. Measured on subjects 1-7
     # (docs/reconstruction.md): a firm hold (100, i.e. 10-25 per weak cell against the fairing's
