@@ -63,6 +63,25 @@ def test_agreeing_samples_have_a_mean_with_lower_noise() -> None:
     assert np.isnan(combine_rescan(z1, z2, RescanConfig(average=False)).mean_mm).all()
 
 
+def test_small_spikes_within_the_threshold_are_leaning() -> None:
+    """A scan sample 0.6 mm in front of its re-scan's (under the threshold, 4.5 σ_d ≈ 0.64 mm) agrees
+    but leans; good pairs lean at the rate of the noise's tail beyond 3.6 σ_d, one in a few thousand."""
+    truth, z1, z2, s1, s2 = _pair(7)
+    ok = np.isfinite(truth) & ~s1 & ~s2
+    small = np.zeros_like(ok)
+    small[60:141:8, 60:141:8] = True
+    small &= ok
+    z1[small] = z2[small] - 0.6
+    r = combine_rescan(z1, z2, RescanConfig())
+    assert r.figures["threshold_mm"] > 0.6
+    assert r.agreed[small].all() and r.leaning[small].all()
+    good = ok & ~small
+    assert 0 < r.leaning[good].sum() < 0.001 * good.sum()
+    assert not (r.leaning & ~r.agreed).any()
+    assert r.figures["leaning"] == int(r.leaning.sum())
+    assert not combine_rescan(z1, z2, RescanConfig(lean_k_sigma=np.inf)).leaning.any()
+
+
 def test_the_samples_the_spike_stage_keeps_take_the_mean() -> None:
     from pipeline.geometry import Intrinsics
     from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
@@ -125,7 +144,7 @@ def test_no_rescan_or_disabled_or_too_little_in_common_keeps_the_scan() -> None:
                    (combine_rescan(z1, z2[:100], RescanConfig()), "re-scan is")):
         assert not r.figures["used"] and why in r.figures["why"]
         np.testing.assert_array_equal(r.range_mm, z1)
-        assert not r.replaced.any() and not r.agreed.any()
+        assert not r.replaced.any() and not r.agreed.any() and not r.leaning.any()
 
 
 def test_simulated_scan_pairs_find_the_scans_spikes() -> None:

@@ -67,6 +67,26 @@ def test_a_sample_the_rescan_confirms_needs_a_spikes_margin() -> None:
     assert not confirmed.removed[~spikes].any()
 
 
+def test_a_sample_leaning_on_its_rescan_needs_less_margin() -> None:
+    """0.45 mm spikes that the re-scan agrees with (within its threshold, so held to ``confirmed_mm``)
+    stay, but are removed where the re-scan says the scan leans forward: in front of the 5×5 fit by
+    ``leaning_mm`` is then enough. Nothing else is removed."""
+    z = sphere_depth()
+    rng = np.random.default_rng(13)
+    zn = z + rng.normal(0, 0.03, z.shape)
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[60:141:10, 85] = spikes[60:141:10, 115] = True
+    zn[spikes] -= 0.45
+    leaning = np.zeros(z.shape, dtype=bool)
+    leaning[:, 80:90] = True  # the spikes of column 85 lean; those of column 115 do not
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    confirmed = np.isfinite(zn)
+    assert not remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), confirmed=confirmed).removed.any()
+    r = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), confirmed=confirmed, leaning=leaning)
+    np.testing.assert_array_equal(r.removed, spikes & leaning)
+    assert np.abs(r.mesh.points[..., 2] - z)[spikes & leaning].max() < 0.15
+
+
 def two_views_with_a_strip() -> tuple[dict[str, RangeMesh], dict[str, np.ndarray], np.ndarray, np.ndarray,
                                        np.ndarray]:
     """A sphere seen from the front and from 30° to the side; the side view has lost everything in

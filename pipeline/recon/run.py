@@ -235,7 +235,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
             lambda: range_to_mesh(cr.range_mm, K, cfg.range_mesh)))
         sr, k2, _ = timed("spikes", lambda rm=rm, k1=k1, v=v, cr=cr: cache.run(
             f"spikes_{v.name}", cfg.spikes, {"range_mesh": k1, "rgb": v.rgb_sha},
-            lambda: with_means(remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb, cr.agreed), cr.mean_mm,
+            lambda: with_means(remove_spikes(rm, cfg.range_mesh, cfg.spikes, v.rgb, cr.agreed, cr.leaning), cr.mean_mm,
                                cfg.range_mesh)))
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed

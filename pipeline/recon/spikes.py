@@ -34,6 +34,14 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   image edge away from depth edges, standing in front of every nearly straight grid line counts at
   a smaller margin when the 3×3 median and the 5×5 fit lean the same way.
 
+- the view's re-scan, where the station kept one (`pipeline.recon.rescan`), has replaced the spikes
+  it disagrees with before this stage. A sample it agrees with is held to a larger margin, unless
+  the scan's sample leans forward of the re-scan's by more than 3.6 σ of their difference: then a
+  smaller margin counts, and the gates for untrusted fits and image regions without edges do not
+  apply (subjects at ≥ 99 % of the spikes and < 1 % of the good samples removed: 48 → 51 of 54 on
+  1–14 and 101–140, where its thresholds were chosen, 72 → 77 of 80 on 141–220; good samples
+  removed, pooled, 0.71 → 0.74–0.75 %).
+
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
 leave); where the fit is not trusted they are deleted.
 """
@@ -85,7 +93,9 @@ class SpikeConfig:
     `nearest_straight_line`) by more than ``interior_line_mm`` (instead of ``crease_interior_mm``),
     provided it is also in front of its 3×3 median and of its 5×5 fit by ``interior_factor``
     thresholds; confirmed_mm: a sample its view's re-scan confirms (`RescanResult.agreed`) and that
-    has no missing 8-neighbour is a spike only when in front of its 5×5 fit by more than this.
+    has no missing 8-neighbour is a spike only when in front of its 5×5 fit by more than this;
+    leaning_mm: a sample its re-scan agrees with but that leans forward (`RescanResult.leaning`) is a
+    spike already when in front of its 5×5 fit by more than this.
     """
 
     radius_px: int = 2
@@ -116,6 +126,7 @@ class SpikeConfig:
     # with a like offset, and a spike stands 1 mm or more in front; most of what the rules flag
     # there is surface the 5×5 fit or a grid line does not follow (creases, silhouettes)
     confirmed_mm: float = 0.6
+    leaning_mm: float = 0.3
 
 
 @dataclass
@@ -299,14 +310,16 @@ def reflectance_contrast(rgb: NDArray[np.uint8], valid: BoolGrid) -> F64:
 
 
 def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeConfig,
-                  rgb: NDArray[np.uint8] | None = None, confirmed: BoolGrid | None = None) -> SpikeResult:
+                  rgb: NDArray[np.uint8] | None = None, confirmed: BoolGrid | None = None,
+                  leaning: BoolGrid | None = None) -> SpikeResult:
     """Stage 2. Returns the corrected mesh and which samples were removed as spikes.
 
     rgb: the view's registered RGB image (400×400×3), if at hand: where it shows no reflectance
     edge, a marginal verdict needs the 3×3 median's agreement. Samples in no triangle of the input
     mesh (silhouettes, islands of one) are not judged: they are not surface and stay out of the
     output mesh (``excluded``). confirmed: (H, W) samples the view's re-scan agrees with
-    (``SpikeConfig.confirmed_mm``).
+    (``SpikeConfig.confirmed_mm``); leaning: (H, W) those of them in front of the re-scan's sample by
+    more than its noise explains (``SpikeConfig.leaning_mm``; not held to ``confirmed_mm``).
     """
     pts = mesh.points
     z = pts[..., 2]
@@ -363,10 +376,15 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
                  & (nearest - z > config.interior_line_mm) & (med - z > 0.0)
                  & (fit.pred - z > config.interior_factor * thr))
         flagged |= inner
+    # in front of the re-scan by more than the noise explains (short of its threshold) and in front
+    # of the 5×5 fit: two independent leanings, each alone too weak
+    lean = np.zeros_like(valid) if leaning is None else in_mesh & fit_ok & leaning & (surface - z > config.leaning_mm)
+    flagged |= lean
     if confirmed is not None:
         # beside a missing sample the 5×5 fit extrapolates across the gap: not a measure there
         border = ndimage.binary_dilation(~valid, np.ones((3, 3))) & valid
-        flagged &= ~(confirmed & ~border & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
+        sure = confirmed if leaning is None else confirmed & ~leaning
+        flagged &= ~(sure & ~border & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
@@ -378,6 +396,7 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
         quiet = contrast < config.quiet_contrast
         weak |= (flagged & ~crease & quiet & (fit.pred - z <= config.quiet_factor * thr)
                  & ~(med - z > config.quiet_median_mm))
+    weak &= ~lean
     flagged &= ~weak
     refill &= ~weak
     lonely |= flagged & ~refill
