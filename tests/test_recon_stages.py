@@ -32,6 +32,7 @@ from pipeline.recon.register import (
     RegistrationConfig,
     click_jacobian,
     kabsch,
+    landmarks_3d,
     powell_landmarks,
     prepare_icp_view,
     rotation_angle_deg,
@@ -407,6 +408,30 @@ def test_glb_is_valid_binary_gltf() -> None:
     doc = json.loads(data[20:20 + n])
     assert kind == 0x4E4F534A and doc["nodes"][0]["scale"] == [0.001] * 3
     assert doc["images"][0]["mimeType"] == "image/png" and doc["accessors"][0]["count"] == 3
+
+
+def test_registration_fits_a_landmark_across_a_small_hole_but_not_across_a_depth_step() -> None:
+    """A click over a pupil-sized hole on smooth surface gets the depth of a quadratic fitted around it;
+    one over a hole at a silhouette (a nose 30 mm in front of the cheek beside the hole) is left out,
+    as that fit blends the two surfaces and lands millimetres off both."""
+    z = sphere_depth()
+    z[96:101, 118:123] = np.nan  # a pupil
+    z[60:100, 60:80] -= 30.0  # a near surface, its edge at column 80
+    z[76:81, 78:83] = np.nan  # a hole straddling that edge
+    mesh = range_to_mesh(z, K, RangeMeshConfig())
+    clicks = {"pupil": (2 * 120 + 0.5, 2 * 98 + 0.5), "silhouette": (2 * 80 + 0.5, 2 * 78 + 0.5)}
+    cfg = RegistrationConfig()
+    blended = landmarks_3d("front", mesh, clicks, [], 0.0, None, cfg.landmark_hole_fit_px)
+    skipped: list[str] = []
+    pts = landmarks_3d("front", mesh, clicks, skipped, 0.0, None, cfg.landmark_hole_fit_px,
+                       hole_fit_rms_mm=cfg.landmark_hole_fit_rms_mm)
+    assert "silhouette" in blended and skipped == ["silhouette"] and list(pts) == ["pupil"]
+    near, far = sphere_depth()[78, 80] - 30.0, sphere_depth()[78, 80]
+    assert min(abs(blended["silhouette"][2] - near), abs(blended["silhouette"][2] - far)) > 3.0
+    d = pts["pupil"] / np.linalg.norm(pts["pupil"])
+    c = np.array([0.0, 0.0, 1000.0])
+    t = d @ c - np.sqrt((d @ c) ** 2 - (c @ c - 90.0**2))  # the ray's analytic hit with the sphere
+    assert np.linalg.norm(pts["pupil"] - t * d) < 0.1
 
 
 def test_landmark_over_a_hole_is_ray_cast_onto_the_surface() -> None:

@@ -63,6 +63,7 @@ class RegistrationConfig:
     turntable_angle_deg: float = 0.05
     landmark_weight_power: float = 0.0  # with "confidence": weight = (confidence product) ** power
     landmark_hole_fit_px: int = 4
+    landmark_hole_fit_rms_mm: float = 3.0
     icp: bool = True
     icp_iterations: int = 30
     icp_stride: int = 1
@@ -125,9 +126,11 @@ def sample_grid(points: F64, uv: F64) -> tuple[F64, NDArray[np.bool_]]:
     return out, ok
 
 
-def _depth_across_hole(points: F64, uv: F64, radius: int) -> F64 | None:
+def _depth_across_hole(points: F64, uv: F64, radius: int, max_rms_mm: float = np.inf) -> F64 | None:
     """Scanner-frame point at range pixel ``uv`` from a quadratic depth fit to the valid samples of
-    the surrounding (2r+1)² window; None if they do not surround it."""
+    the surrounding (2r+1)² window; None if they do not surround it, or if the fit misses them by more
+    than ``max_rms_mm`` RMS (a window across a depth step: the hole is a silhouette's or a shadow's,
+    and the fit a blend of the near and far surfaces)."""
     h, w = points.shape[:2]
     u0, v0 = int(round(uv[0])), int(round(uv[1]))
     vs, us = slice(max(v0 - radius, 0), min(v0 + radius + 1, h)), slice(max(u0 - radius, 0), min(u0 + radius + 1, w))
@@ -142,6 +145,8 @@ def _depth_across_hole(points: F64, uv: F64, radius: int) -> F64 | None:
         return None
     A = np.stack([np.ones_like(du), du, dv, du * du, dv * dv, du * dv], axis=1)
     coef = np.linalg.lstsq(A, z[ok], rcond=None)[0]
+    if not np.sqrt(np.mean((A @ coef - z[ok]) ** 2)) <= max_rms_mm:
+        return None
     zc = float(coef[0])
     # the ray through uv: points are (x_n z, y_n z, z); x_n, y_n interpolate linearly in pixels
     pn = points[vs, us][ok] / z[ok][:, None]
@@ -180,7 +185,7 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
                  skipped: list[str] | None = None, min_confidence: float = 0.0,
                  confidence: dict[str, float] | None = None, hole_fit_px: int = 0,
                  sensitivity: dict[str, float] | None = None,
-                 jacobian: dict[str, F64] | None = None) -> dict[str, F64]:
+                 jacobian: dict[str, F64] | None = None, hole_fit_rms_mm: float = np.inf) -> dict[str, F64]:
     """Scanner-frame 3-D landmarks (mm) of one view, bilinear on the range grid.
 
     A landmark outside the image raises LandmarkError naming the view and landmark. One over missing
@@ -213,7 +218,7 @@ def landmarks_3d(view: str, mesh: RangeMesh, landmarks_rgb: dict[str, tuple[floa
         p, ok, c = p_all[i], bool(ok_all[i]), float(c_all[i])
         if not ok and hole_fit_px > 0:
             # over a small hole (dark brow, pupil): the depth of a quadratic fitted to the samples around
-            q = _depth_across_hole(mesh.points, uv[i], hole_fit_px)
+            q = _depth_across_hole(mesh.points, uv[i], hole_fit_px, hole_fit_rms_mm)
             if q is not None:
                 p, ok, c = q, True, float(min_confidence)
         if not ok or c < min_confidence:
@@ -468,7 +473,8 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     lm_sens: dict[str, dict[str, float]] = {v: {} for v in meshes}
     lm_jac: dict[str, dict[str, F64]] = {v: {} for v in meshes}
     lm3 = {v: landmarks_3d(v, meshes[v], landmarks_rgb.get(v, {}), no_range[v], config.min_landmark_confidence,
-                           lm_conf[v], config.landmark_hole_fit_px, lm_sens[v], lm_jac[v]) for v in meshes}
+                           lm_conf[v], config.landmark_hole_fit_px, lm_sens[v], lm_jac[v],
+                           config.landmark_hole_fit_rms_mm) for v in meshes}
     ref_model = {k: apply(T_init[ref], p[None])[0] for k, p in lm3[ref].items()}
     T_out: dict[str, F64] = {ref: T_init[ref]}
     T_alone: dict[str, F64] = {ref: T_init[ref]}
