@@ -106,7 +106,7 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # the 0.99 (this one, with its re-scans: 1.0 at 0.0075 good removed; single scans 0.9928 at
+    # the 0.99 (this one, with its re-scans: 1.0 at 0.0079 good removed; single scans 0.9928 at
     # 0.0089), not reached on every subject (docs/reconstruction.md)
     assert s["removed_fraction"] >= 0.99
     assert s["good_removed_fraction"] < 0.01
