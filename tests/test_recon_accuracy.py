@@ -173,6 +173,12 @@ def test_outputs_and_report(run: tuple[Path, SessionTruth, ReconResult, dict[str
     # the cross-view test's removals are counted with stage 2's
     assert all(0 < f["free_space_removed"] <= f["removed"] for f in rep["figures"]["spikes"].values())
     md = (out / "report.md").read_text()
+    # each side view's landmarks with their share of the Mahalanobis weight after the reweighting
+    for lm in rep["figures"]["registration"]["landmark"].values():
+        w = lm["robust_weight"]
+        assert set(w) == set(lm["landmarks"]) and all(0.0 <= x <= 1.0 for x in w.values()) and max(w.values()) > 0.9
+        assert lm["downweighted"] == [k for k in lm["landmarks"] if w[k] < 0.5]
+        assert f"down-weighted {', '.join(lm['downweighted']) or 'none'})" in md
     images = [line.split("(")[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
     assert len(images) >= 8 and all((out / p).is_file() for p in images)
     model = load_face_model(out)

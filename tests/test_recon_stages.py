@@ -39,6 +39,7 @@ from pipeline.recon.register import (
     rotvec_T,
     sample_grid,
     sample_quadrics,
+    solve_landmarks,
 )
 from pipeline.recon.run import ConfigError, config_from_dict
 from pipeline.recon.spikes import SpikeConfig, edge_samples, remove_spikes
@@ -193,6 +194,36 @@ def test_landmark_prior_and_mahalanobis_weights() -> None:
     Mz, _ = powell_landmarks(src, dst + np.array([5.0, 0.0, 0.0]), Wz)
     Mt, _ = powell_landmarks(src, dst, Wz)
     assert np.allclose(Mz[:3, :3], Mt[:3, :3], atol=1e-3)
+
+
+def test_a_landmark_off_by_more_than_its_covariance_loses_its_weight() -> None:
+    """Landmarks uncertain by 1 mm along the surface (x, y) and 0.1 mm across it (z), one of them
+    3 mm off across the surface: inside the 6 mm consensus, so only the Mahalanobis reweighting
+    (Tukey on each landmark's Mahalanobis distance) can discount it."""
+    rng = np.random.default_rng(11)
+    n = 30
+    src = np.column_stack([rng.uniform(-50, 50, (n, 2)), rng.normal(0, 10, n)]) + [0.0, 0.0, 900.0]
+    T_true = rotvec_T(np.array([0.004, -0.006, 0.002, 0.5, -0.3, 0.2]), src.mean(0))
+    cov = np.diag([1.0, 1.0, 0.01])
+    dst = apply(T_true, src) + rng.multivariate_normal(np.zeros(3), cov, n)
+    dst[0, 2] += 3.0  # 30 σ across the surface
+    W = np.repeat(np.linalg.inv(cov)[None], n, 0)
+    keep = np.ones(n, dtype=bool)
+    # the answer without the bad landmark, which the reweighting should come back to
+    M_without = solve_landmarks(src[1:], dst[1:], W[1:], RegistrationConfig(landmark_loss="none"), keep[1:],
+                                prior_on=False)[0]
+    off = {}
+    for loss in ("none", "tukey"):
+        M, info, _, _, _, robust = solve_landmarks(src, dst, W, RegistrationConfig(landmark_loss=loss), keep,
+                                                   prior_on=False)
+        assert info["converged"]
+        off[loss] = rotation_angle_deg(M[:3, :3] @ M_without[:3, :3].T)
+        if loss == "tukey":
+            assert robust[0] == 0.0 and robust[1:].min() > 0.3, robust
+        else:
+            assert np.all(robust == 1.0)
+    # the inliers keep Tukey weights of 0.3-1, so not the same answer, but near it
+    assert off["none"] > 0.1 and off["tukey"] < 0.25 * off["none"], off
 
 
 def test_fair_fill_follows_curvature() -> None:

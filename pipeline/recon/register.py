@@ -35,6 +35,9 @@ class RegistrationConfig:
     max_landmark_rms_mm: a landmark fit worse than this means registration did not converge;
     landmark_weights: "anisotropic" (Mahalanobis: each click uncertain by ``landmark_click_px`` RGB px
     along the surface, ``landmark_floor_mm`` in every direction), "sensitivity" or "confidence";
+    landmark_loss, landmark_loss_c, landmark_irls: with "anisotropic" weights, Powell's minimum is
+    reweighted ``landmark_irls`` times by the M-estimator ``landmark_loss`` ("tukey", "cauchy",
+    "huber"; "none": off) of each landmark's Mahalanobis distance, constant c in σ units;
     prior: MAP with the turntable pose as a Gaussian prior, σ from ``head_motion_deg``/``_mm`` of the
     subject in each view and ``turntable_angle_deg`` (off: the landmarks alone, as the paper);
     icp_*: ICP iterations, stride over the grid, initial and minimum rejection distance,
@@ -56,7 +59,10 @@ class RegistrationConfig:
     min_landmark_confidence: float = 0.1
     landmark_weights: str = "anisotropic"  # Mahalanobis (click along the surface); "sensitivity"; "confidence"
     landmark_click_px: float = 1.0
-    landmark_floor_mm: float = 0.3
+    landmark_floor_mm: float = 0.1
+    landmark_loss: str = "tukey"  # on the Mahalanobis distances; "none", "cauchy", "huber"
+    landmark_loss_c: float = 4.685
+    landmark_irls: int = 5
     prior: bool = True
     head_motion_deg: float = 1.5
     head_motion_mm: float = 2.0
@@ -421,13 +427,16 @@ def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
 
 def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationConfig,
                     inliers: NDArray[np.bool_] | None = None,
-                    prior_on: bool = True) -> tuple[F64, dict[str, float], F64, F64, F64]:
+                    prior_on: bool = True) -> tuple[F64, dict[str, float], F64, F64, F64, F64]:
     """Eq. 1–3 on corresponding model-frame landmarks src → dst (N, 3) mm: the landmarks outside the
     best 3-landmark consensus are dropped (unless ``inliers`` is given), then Powell's minimum;
     with ``prior_on`` and ``config.prior`` the turntable prior joins the energy (MAP), else the
-    landmarks alone decide.
+    landmarks alone decide. With Mahalanobis weights ((N, 3, 3) inverse covariances) the minimum
+    is reweighted ``landmark_irls`` times by ``landmark_loss`` of each landmark's Mahalanobis
+    distance (a standardised residual: the covariances are in mm², the residuals in mm).
 
-    Returns (M 4×4, Powell info, the kept src, dst and their weights)."""
+    Returns (M 4×4, Powell info, the kept src, dst and their weights, and each kept landmark's
+    robust factor in [0, 1] on its weight: ones without reweighting)."""
     # a landmark on a steep slope seen obliquely lands far off: keep the largest consensus set
     keep = consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks) if inliers is None \
         else inliers
@@ -440,7 +449,18 @@ def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationCon
     s, d = src[keep], dst[keep]
     prior = turntable_prior(config) if prior_on else np.zeros(6)
     M, info = powell_landmarks(s, d, W, prior)
-    return M, info, s, d, w
+    f = np.ones(len(s))
+    if config.landmark_loss != "none" and w.ndim == 3:
+        # a click on a crease or across a depth step lands further off than its covariance says
+        for _ in range(config.landmark_irls):
+            r = apply(M, s) - d
+            f_new = robust_weights(np.sqrt(np.einsum("ni,nij,nj->n", r, W, r)), config.landmark_loss,
+                                   config.landmark_loss_c)
+            if (f_new > 0).sum() < config.min_landmarks:
+                break
+            f = f_new
+            M, info = powell_landmarks(s, d, W * f[:, None, None], prior)
+    return M, info, s, d, w, f
 
 
 def landmark_covariance(jac: F64 | None, T_model_from_scanner: F64, config: RegistrationConfig) -> F64:
@@ -507,18 +527,21 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             raise RegistrationError(f"registration.landmark_weights must be 'anisotropic', 'sensitivity' or "
                                     f"'confidence', "
                                     f"got {config.landmark_weights!r}")
+        if config.landmark_loss not in ("none", "tukey", "cauchy", "huber"):
+            raise RegistrationError(f"registration.landmark_loss must be 'none', 'tukey', 'cauchy' or 'huber', "
+                                    f"got {config.landmark_loss!r}")
         bad = ~consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks)
         dropped = [k for k, b in zip(common, bad, strict=True) if b]
         common = [k for k, b in zip(common, bad, strict=True) if not b]
         _check_spread(v, common, dst[~bad], config.collinear_ratio)
-        M, info, src_k, dst_k, w = solve_landmarks(src, dst, conf, config, ~bad)
+        M, info, src_k, dst_k, w, robust = solve_landmarks(src, dst, conf, config, ~bad)
         # the landmarks alone (no turntable prior): the paper's registration, reported separately
         M_alone = solve_landmarks(src, dst, conf, config, ~bad, prior_on=False)[0] if config.prior else M
         src, dst = src_k, dst_k
         # the cross-check: the closed form takes scalar weights only (1 / trace of each covariance),
         # so Powell is run on that same energy to check the solver; the Mahalanobis weights' and the
         # prior's effect is reported apart
-        w_iso = 1.0 / np.trace(np.linalg.inv(w), axis1=1, axis2=2) if w.ndim == 3 else w
+        w_iso = robust / np.trace(np.linalg.inv(w), axis1=1, axis2=2) if w.ndim == 3 else w
         K = kabsch(src, dst, w_iso)
         M_iso = powell_landmarks(src, dst, w_iso)[0] if w.ndim == 3 or config.prior else M
         rms = float(np.sqrt(np.mean(np.sum((apply(M, src) - dst) ** 2, axis=1))))
@@ -531,6 +554,9 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             "per_landmark_mm": {k: float(e) for k, e in zip(common, np.linalg.norm(apply(M, src) - dst, axis=1),
                                                              strict=True)},
             "powell": info,
+            # each landmark's share of its Mahalanobis weight after the robust reweighting (MAP)
+            "robust_weight": {k: float(f) for k, f in zip(common, robust, strict=True)},
+            "downweighted": [k for k, f in zip(common, robust, strict=True) if f < 0.5],
             "kabsch_disagreement_deg": rotation_angle_deg(M_iso[:3, :3] @ K[:3, :3].T),
             "kabsch_disagreement_mm": float(np.linalg.norm(apply(M_iso, c[None]) - apply(K, c[None]))),
             "weights_and_prior_vs_kabsch_deg": rotation_angle_deg(M[:3, :3] @ K[:3, :3].T),

@@ -131,8 +131,9 @@ def _markdown(rep: dict[str, Any], files: dict[str, str]) -> str:
     L += ["## 3. Registration", "", "| view | landmarks | landmark RMS (mm) | Powell vs Kabsch (°, mm) |",
           "|---|---|---|---|"]
     for n, d in fig["registration"]["landmark"].items():
-        L.append(f"| {n} | {len(d['landmarks'])} (dropped {', '.join(d['dropped']) or 'none'}) | "
-                 f"{_fmt(d['rms_mm'])} | {_fmt(d['kabsch_disagreement_deg'])}, {_fmt(d['kabsch_disagreement_mm'])} |")
+        L.append(f"| {n} | {len(d['landmarks'])} (dropped {', '.join(d['dropped']) or 'none'}; "
+                 f"down-weighted {', '.join(d['downweighted']) or 'none'}) | {_fmt(d['rms_mm'])} | "
+                 f"{_fmt(d['kabsch_disagreement_deg'])}, {_fmt(d['kabsch_disagreement_mm'])} |")
     icp = fig["registration"]["icp"]
     if icp:
         L += ["", f"ICP: {icp['iterations']} iterations.", "", "| overlap | correspondences | RMS (mm) | p95 (mm) |",

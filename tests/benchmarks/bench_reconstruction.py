@@ -347,7 +347,7 @@ def landmark_only_3d_noise(truth: SessionTruth, session_root: Path, noise_mm: fl
             src = apply(T0[side], Ps + rng.normal(0, sd, P.shape))
             dst = apply(T0["front"], Pf + rng.normal(0, sd, P.shape))
             for kind, prior_on in (("alone", False), ("map", True))[:2 if with_prior else 1]:
-                M, _, _, _, _ = solve_landmarks(src, dst, np.ones(len(P)), cfg, prior_on=prior_on)
+                M = solve_landmarks(src, dst, np.ones(len(P)), cfg, prior_on=prior_on)[0]
                 e = ev.pose_errors({"front": T0["front"], side: M @ T0[side]}, Tt, "front", c)[side]
                 err[kind].append((e["rotation_deg"], e["translation_mm"]))
         out[side] = {"landmarks": len(common)}
