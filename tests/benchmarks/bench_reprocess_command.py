@@ -3,9 +3,12 @@ benchmark's sessions (bench_reconstruction.benchmark_session: 0.1 mm depth noise
 clicks, 0.3 mm wrinkle), with the kernels built ahead of time and, alternating run by run on the same
 session, with numba's JIT (``FACE_RECON_JIT=1``, its cache filled), so that the machine's drift over
 the series falls on both alike; or (``--compare rescan``) with the views' re-scans used and, alternating,
-not used (``{"rescan": {"enabled": false}}``), both with the built kernels. Prints JSON.
+not used (``{"rescan": {"enabled": false}}``); or (``--compare landmarks``) with the landmarks'
+robust reweighting and, alternating, without it and with the former 0.3 mm floor
+(``{"registration": {"landmark_loss": "none", "landmark_floor_mm": 0.3}}``); the last two with the
+built kernels. Prints JSON.
 Run: ``.venv/bin/python tests/benchmarks/bench_reprocess_command.py [--seeds 101 102 …] [--repeats 2]
-[--compare jit|rescan]``.
+[--compare jit|rescan|landmarks]``.
 """
 
 from __future__ import annotations
@@ -32,8 +35,11 @@ def comparisons(work: Path) -> dict[str, dict[str, Mode]]:
     """The two modes of each comparison: the first is the default command."""
     single = work / "single-scan.json"
     single.write_text(json.dumps({"rescan": {"enabled": False}}))
+    plain = work / "plain-landmarks.json"
+    plain.write_text(json.dumps({"registration": {"landmark_loss": "none", "landmark_floor_mm": 0.3}}))
     return {"jit": {"built": ({}, []), "jit": ({compiled.FORCE_JIT: "1"}, [])},
-            "rescan": {"rescan": ({}, []), "single": ({}, ["--config", str(single)])}}
+            "rescan": {"rescan": ({}, []), "single": ({}, ["--config", str(single)])},
+            "landmarks": {"robust": ({}, []), "plain": ({}, ["--config", str(plain)])}}
 
 
 def run_command(session: Path, out: Path, mode: Mode) -> tuple[float, float]:
@@ -56,8 +62,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--repeats", type=int, default=2, help="runs per mode and subject")
-    ap.add_argument("--compare", choices=("jit", "rescan"), default="jit",
-                    help="built kernels against the JIT, or the re-scans used against not used")
+    ap.add_argument("--compare", choices=("jit", "rescan", "landmarks"), default="jit",
+                    help="built kernels against the JIT, the re-scans used against not used, or the "
+                         "landmarks' robust reweighting against none")
     args = ap.parse_args()
     if compiled.status()[1]:
         raise SystemExit("the kernels are not built for this source: python -m pipeline.recon.build_kernels")
