@@ -226,6 +226,25 @@ def test_a_landmark_off_by_more_than_its_covariance_loses_its_weight() -> None:
     assert off["none"] > 0.1 and off["tukey"] < 0.25 * off["none"], off
 
 
+def test_the_reweighting_keeps_no_set_that_leaves_the_rotation_undetermined() -> None:
+    """Six landmarks on a line fit exactly; four more, off it, are 4 mm (40 σ) off across the
+    surface in a pattern no rigid motion follows. Tukey would keep only the line, about which the
+    rotation is free, so the reweighting stops at the unweighted answer."""
+    line = np.array([[x, 0.0, 900.0] for x in (0.0, 12.0, 24.0, 36.0, 48.0, 60.0)])
+    others = np.array([[10.0, 40.0, 905.0], [50.0, -40.0, 895.0], [20.0, -30.0, 890.0], [40.0, 30.0, 900.0]])
+    src = np.vstack([line, others])
+    dst = src.copy()
+    dst[6:, 2] += [4.0, 4.0, -4.0, -4.0]
+    W = np.repeat(np.linalg.inv(np.diag([1.0, 1.0, 0.01]))[None], len(src), 0)
+    keep = np.ones(len(src), dtype=bool)
+    M0 = solve_landmarks(src, dst, W, RegistrationConfig(landmark_loss="none"), keep, prior_on=False)[0]
+    r = apply(M0, src) - dst
+    assert np.all(np.sqrt(np.einsum("ni,nij,nj->n", r, W, r))[6:] > RegistrationConfig().landmark_loss_c)
+    M, info, _, _, _, robust = solve_landmarks(src, dst, W, RegistrationConfig(), keep, prior_on=False)
+    assert info["converged"] and np.all(robust == 1.0)
+    np.testing.assert_allclose(M, M0, atol=1e-9)
+
+
 def test_fair_fill_follows_curvature() -> None:
     y, x = np.mgrid[-40:41, -40:41].astype(float)
     r = 100.0 + 0.01 * (x * x + 2 * y * y)  # a curved bowl, radius in mm

@@ -456,8 +456,12 @@ def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationCon
             r = apply(M, s) - d
             f_new = robust_weights(np.sqrt(np.einsum("ni,nij,nj->n", r, W, r)), config.landmark_loss,
                                    config.landmark_loss_c)
-            if (f_new > 0).sum() < config.min_landmarks:
+            alive = d[f_new > 0]
+            if len(alive) < config.min_landmarks:
                 break
+            sv = np.linalg.svd(alive - alive.mean(0), compute_uv=False)
+            if sv[1] < config.collinear_ratio * sv[0]:
+                break  # the landmarks it would keep leave a rotation undetermined
             f = f_new
             M, info = powell_landmarks(s, d, W * f[:, None, None], prior)
     return M, info, s, d, w, f
