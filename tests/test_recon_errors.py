@@ -149,6 +149,15 @@ def test_bad_config_file(session: Path, tmp_path: Path, capsys: pytest.CaptureFi
     assert rc == 2 and "unknown parameter merge.spacing" in err
 
 
+def test_unknown_landmark_loss(session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"registration": {"landmark_loss": "bisquare"}}))
+    rc = main(["reprocess", str(session), "--out", str(tmp_path / "out"), "--config", str(cfg)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "registration.landmark_loss must be" in err and "'bisquare'" in err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+
+
 def _plane_view(offset_mm: float) -> tuple[np.ndarray, Intrinsics]:
     K = Intrinsics.for_field_of_view(17.0)
     z = np.full((200, 200), 900.0)

@@ -492,6 +492,9 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
     ref = config.reference
     if ref not in meshes:
         raise RegistrationError(f"reference view {ref} is missing from the session")
+    if config.landmark_loss not in ("none", "tukey", "cauchy", "huber"):
+        raise RegistrationError(f"registration.landmark_loss must be 'none', 'tukey', 'cauchy' or 'huber', "
+                                f"got {config.landmark_loss!r}")
     no_range: dict[str, list[str]] = {v: [] for v in meshes}
     lm_conf: dict[str, dict[str, float]] = {v: {} for v in meshes}
     lm_sens: dict[str, dict[str, float]] = {v: {} for v in meshes}
@@ -531,9 +534,6 @@ def register_landmarks(meshes: dict[str, RangeMesh], landmarks_rgb: dict[str, di
             raise RegistrationError(f"registration.landmark_weights must be 'anisotropic', 'sensitivity' or "
                                     f"'confidence', "
                                     f"got {config.landmark_weights!r}")
-        if config.landmark_loss not in ("none", "tukey", "cauchy", "huber"):
-            raise RegistrationError(f"registration.landmark_loss must be 'none', 'tukey', 'cauchy' or 'huber', "
-                                    f"got {config.landmark_loss!r}")
         bad = ~consensus_inliers(src, dst, config.landmark_reject_mm, config.min_landmarks)
         dropped = [k for k, b in zip(common, bad, strict=True) if b]
         common = [k for k, b in zip(common, bad, strict=True) if not b]
