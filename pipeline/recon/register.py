@@ -418,9 +418,14 @@ def consensus_inliers(src: F64, dst: F64, tol_mm: float, min_count: int) -> NDAr
     return best if count >= 0 and best.sum() >= min_count else np.ones(n, dtype=bool)
 
 
-def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
+def _spread(pts: F64) -> float:
+    """Second over first singular value of the centred points (N, 3): 0 for points on a line."""
     s = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
-    if s[0] <= 1e-9 or s[1] / s[0] < ratio:
+    return float(s[1] / s[0]) if s[0] > 1e-9 else 0.0
+
+
+def _check_spread(view: str, names: list[str], pts: F64, ratio: float) -> None:
+    if _spread(pts) < ratio:
         raise LandmarkError(f"view {view}: landmarks {', '.join(names)} are (nearly) collinear, so the rotation "
                             "about their line is undetermined; add a landmark off that line")
 
@@ -457,11 +462,8 @@ def solve_landmarks(src: F64, dst: F64, confidence: F64, config: RegistrationCon
             f_new = robust_weights(np.sqrt(np.einsum("ni,nij,nj->n", r, W, r)), config.landmark_loss,
                                    config.landmark_loss_c)
             alive = d[f_new > 0]
-            if len(alive) < config.min_landmarks:
-                break
-            sv = np.linalg.svd(alive - alive.mean(0), compute_uv=False)
-            if sv[1] < config.collinear_ratio * sv[0]:
-                break  # the landmarks it would keep leave a rotation undetermined
+            if len(alive) < config.min_landmarks or _spread(alive) < config.collinear_ratio:
+                break  # the landmarks it would keep leave the pose undetermined
             f = f_new
             M, info = powell_landmarks(s, d, W * f[:, None, None], prior)
     return M, info, s, d, w, f
