@@ -4,8 +4,9 @@ Run: ``.venv/bin/python tests/benchmarks/bench_registration.py [--seed 2] [--rep
 Writes the session the speed figures use (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle), runs
 stages 1–2 as the pipeline does, then times (``time.process_time``: CPU, not wall, since the
 machine is shared) each part ``--repeats`` times in this warm process: ``landmarks_3d`` of every
-view, ``consensus_inliers`` of every side view, ``register_landmarks``, ``prepare_icp_view`` of
-every view, ``icp_joint`` and the whole ``register`` as stage 3 calls it (views prepared inside).
+view, ``consensus_inliers`` of every side view, ``register_landmarks`` (and, for what the robust
+reweighting costs, ``register_landmarks_no_reweighting``: ``landmark_loss`` "none"), ``prepare_icp_view``
+of every view, ``icp_joint`` and the whole ``register`` as stage 3 calls it (views prepared inside).
 Per part: min and median seconds. ``cold_first_call_s``: the first ``register`` of the process
 (numba kernels loaded from their cache). ``poses``: the final poses (4×4 model_from_scanner), to
 compare two versions (``--poses FILE`` writes them there as JSON as well).
@@ -14,6 +15,7 @@ compare two versions (``--poses FILE`` writes them there as JSON as well).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -88,10 +90,12 @@ def main() -> None:
             consensus_inliers(src, dst, rc.landmark_reject_mm, rc.min_landmarks)
 
     prepared = {n: prepare_icp_view(m, rc) for n, m in meshes.items()}
+    plain = dataclasses.replace(rc, landmark_loss="none")
     parts: dict[str, Any] = {
         "landmarks_3d_all_views": cpu(all_landmarks, args.repeats),
         "consensus_inliers_all_views": cpu(all_consensus, args.repeats),
         "register_landmarks": cpu(lambda: register_landmarks(meshes, lms, T0, rc), args.repeats),
+        "register_landmarks_no_reweighting": cpu(lambda: register_landmarks(meshes, lms, T0, plain), args.repeats),
         "prepare_icp_view_all_views": cpu(lambda: [prepare_icp_view(m, rc) for m in meshes.values()], args.repeats),
         "icp_joint": cpu(lambda: icp_joint(meshes, reg.T_landmark, K, rc, prepared), args.repeats),
         "register_stage": cpu(lambda: register(meshes, lms, T0, K, rc,
