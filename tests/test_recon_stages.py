@@ -15,16 +15,18 @@ from pipeline.geometry import Intrinsics, apply, homogeneous, rot_y
 from pipeline.gltf import build_glb
 from pipeline.recon import cache
 from pipeline.recon.edit import (
+    EditConfig,
     boundary_components,
     boundary_loops,
     close_small_loops,
     drop_small_components,
+    edit_grid,
     fair_fill,
     occluding_rim,
     rim_quadrics,
 )
 from pipeline.recon.freespace import FreeSpaceConfig, free_space_violations, remove_free_space_spikes
-from pipeline.recon.merge import MergeConfig, grid_mesh, merge_views
+from pipeline.recon.merge import MergeConfig, SphereGrid, grid_mesh, merge_views
 from pipeline.recon.metrics import MeshDistance
 from pipeline.recon.rangemesh import RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, exact_distances, reduce_mesh, reduction_error
@@ -42,7 +44,7 @@ from pipeline.recon.register import (
     solve_landmarks,
 )
 from pipeline.recon.run import ConfigError, config_from_dict
-from pipeline.recon.spikes import SpikeConfig, edge_samples, remove_spikes
+from pipeline.recon.spikes import SpikeConfig, doubtful_mesh, edge_samples, remove_spikes
 
 K = Intrinsics.for_field_of_view(17.0)
 
@@ -245,6 +247,58 @@ def test_the_reweighting_keeps_no_set_that_leaves_the_rotation_undetermined() ->
     np.testing.assert_allclose(M, M0, atol=1e-9)
 
 
+def test_doubtful_samples_are_the_confirmed_removals_beside_a_hole() -> None:
+    """A removed sample the re-scan agrees with is doubtful where the fits that judged it extrapolate
+    (beside a missing sample): out of the surface, but kept as the surface it would make. Away from
+    a hole, or with no re-scan, no removal is doubtful."""
+    z = sphere_depth()
+    zn = z + np.random.default_rng(3).normal(0, 0.05, z.shape)
+    zn[80:90, 120:150] = np.nan
+    spikes = np.zeros(z.shape, dtype=bool)
+    spikes[90, 125:150:4] = True  # on the hole's lower border
+    spikes[120, 60:90:6] = True  # far from any hole
+    zn[spikes] -= 1.5
+    mesh = range_to_mesh(zn, K, RangeMeshConfig())
+    r = remove_spikes(mesh, RangeMeshConfig(), SpikeConfig(), confirmed=np.isfinite(zn),
+                      leaning=np.zeros(z.shape, dtype=bool))
+    assert r.removed[spikes].all()
+    assert r.doubtful[90, 125:150:4].all() and not r.doubtful[120].any()
+    assert not (r.doubtful & ~r.removed).any()
+    assert not remove_spikes(mesh, RangeMeshConfig(), SpikeConfig()).doubtful.any()
+    d = doubtful_mesh(r.mesh, mesh.points, r.doubtful, RangeMeshConfig())
+    assert len(d.faces) and r.doubtful.ravel()[d.faces].any(axis=1).all()
+    assert np.array_equal(d.points[r.doubtful], mesh.points[r.doubtful])
+
+
+def test_a_patch_leans_on_doubtful_data_in_a_hole_but_never_grows_past_the_border() -> None:
+    """Doubtful data (a 2 mm bump the rim cannot predict) shapes a small interior hole's patch,
+    softly; with its weight 0 the patch is the fairing's alone; in a hole larger than
+    ``doubtful_max_mm2`` it is not used; beyond the measured border it adds no cell."""
+    y, x = np.mgrid[-40:41, -40:41].astype(float)
+    truth = 100.0 + 0.01 * (x * x + y * y) + 2.0 * np.exp(-(x * x + y * y) / 20.0)
+    outside = np.abs(x) > 35
+
+    def edited(hole: np.ndarray, config: EditConfig) -> np.ndarray:
+        rad = np.where(hole | outside, np.nan, truth)
+        dr = np.where(hole | outside, truth, np.nan)
+        g = SphereGrid(np.zeros(3), -0.4, 0.4, 0.01, rad, np.where(np.isfinite(rad), 1.0, 0.0),
+                       np.zeros(rad.shape, bool), doubtful_radius=dr,
+                       doubtful_weight=np.where(np.isfinite(dr), 0.2, 0.0))
+        e = edit_grid(g, 1.0, config).grid
+        assert e.filled[hole].all() and np.isnan(e.radius[outside]).all()
+        return np.asarray(e.radius)
+
+    hole = x * x + y * y < 8**2  # 197 cells of 1 mm²
+    err = {w: float(np.sqrt(np.mean((edited(hole, EditConfig(doubtful_data_weight=w))[hole] - truth[hole]) ** 2)))
+           for w in (100.0, 0.0)}
+    assert err[100.0] < 0.1 < 0.5 < err[0.0], err
+    large = x * x + y * y < 11**2  # 373 cells
+    assert np.array_equal(edited(large, EditConfig()), edited(large, EditConfig(doubtful_data_weight=0.0)),
+                          equal_nan=True)
+    assert not np.array_equal(edited(large, EditConfig(doubtful_max_mm2=400.0)), edited(large, EditConfig()),
+                              equal_nan=True)
+
+
 def test_fair_fill_follows_curvature() -> None:
     y, x = np.mgrid[-40:41, -40:41].astype(float)
     r = 100.0 + 0.01 * (x * x + 2 * y * y)  # a curved bowl, radius in mm
@@ -302,7 +356,6 @@ def test_occluding_rim_lets_a_cavity_patch_drop() -> None:
 
 
 def test_grid_mesh_and_small_loops() -> None:
-    from pipeline.recon.merge import SphereGrid
     rad = np.full((40, 60), 100.0)
     rad[20, 30] = np.nan
     g = SphereGrid(np.zeros(3), -0.3, 0.2, 0.01, rad, np.ones_like(rad), np.zeros(rad.shape, bool))
@@ -356,6 +409,29 @@ def test_merge_two_views_of_a_sphere_is_one_layer() -> None:
     d = np.abs(np.linalg.norm(v, axis=1) - 90.0)
     assert np.sqrt(np.mean(d**2)) < 0.05 and d.max() < 0.5
     assert mr.report["cells_by_view_count"]["2"] > 1000
+
+
+def test_merge_keeps_doubtful_data_apart_where_no_view_measured() -> None:
+    """A view's doubtful samples become the grid's doubtful data only in cells no view measured, on
+    the surface they sample; the measured grid is the same with or without them."""
+    cfg = RangeMeshConfig()
+    z = sphere_depth()
+    hole = np.zeros(z.shape, dtype=bool)
+    hole[95:105, 95:105] = True
+    full = range_to_mesh(z, K, cfg)
+    cut = range_to_mesh(np.where(hole, np.nan, z), K, cfg)
+    poses = {"front": np.linalg.inv(homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])))}
+    plain = merge_views({"front": cut}, poses, MergeConfig(centre_back_mm=70.0)).grid
+    mr = merge_views({"front": cut}, poses, MergeConfig(centre_back_mm=70.0),
+                     {"front": doubtful_mesh(cut, full.points, hole, cfg)})
+    g = mr.grid
+    assert g.doubtful_radius is not None and g.doubtful_weight is not None
+    has = np.isfinite(g.doubtful_radius)
+    assert has.sum() > 50 and not (has & np.isfinite(g.radius)).any() and (g.doubtful_weight[has] > 0).all()
+    assert np.array_equal(g.radius, plain.radius, equal_nan=True)
+    p = g.centre + g.doubtful_radius[has][:, None] * g.directions()[has]
+    assert np.abs(np.linalg.norm(p, axis=1) - 90.0).max() < 0.1
+    assert mr.report["cells_with_doubtful_data"] == int(has.sum())
 
 
 def test_reduction_keeps_shape_and_border() -> None:

@@ -10,7 +10,8 @@
   surrounding curvature near its rim but does not carry the rim's slope (and its noise) far into a
   large hole. Cells the merge left out for too little confidence (``SphereGrid.weak_radius``) are
   unknowns of the patch too, but held to their fused radius by a data term weighted by their
-  confidence: the patch follows weak evidence and smooths its noise.
+  confidence: the patch follows weak evidence and smooths its noise. In small holes (what a rim
+  hides) the spike stage's doubtful samples (``SphereGrid.doubtful_radius``) hold it the same way.
 """
 
 from __future__ import annotations
@@ -61,6 +62,12 @@ class EditConfig:
     # thin plate far from the rim is not (it rounds off the chin-neck crease by up to 2.4 mm)
     weak_data_weight: float = 100.0
     weak_border: bool = True  # also fair the weak cells at the outer border (needs weak_data_weight > 0)
+    # × summed confidence: how firmly a patch follows the views' doubtful samples (SphereGrid.
+    # doubtful_radius: removed as spikes beside a missing sample, where the re-scan agreed) inside
+    # interior holes of at most doubtful_max_mm2 (what a rim hides: the nostrils, the tragi; in a
+    # larger hole, the chin's underside, the weak cells carry the patch); 0 = ignore them
+    doubtful_data_weight: float = 100.0
+    doubtful_max_mm2: float = 300.0
     # occluding rims: a measured rim cell whose radius falls into a small hole by more than this ×
     # the grid step (45°: the surface turns away from the centre) is the edge of what hides the
     # hole (a nostril's rim over its cavity), so the patch is not made to continue its falling slope
@@ -296,7 +303,15 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
         touching[lab_b[kept]] = True
         touching[0] = False
         border &= touching[lab_b]
+    soft_r = grid.weak_radius
     soft_w = None if grid.weak_radius is None else config.weak_data_weight * grid.weight
+    use = np.zeros_like(new)
+    if grid.doubtful_radius is not None and grid.doubtful_weight is not None and config.doubtful_data_weight > 0:
+        small_hole = np.concatenate([[False], hole_sizes <= config.doubtful_max_mm2])[hole_lab]
+        use = small_hole & np.isfinite(grid.doubtful_radius)
+        soft_r = np.where(use, grid.doubtful_radius, np.nan if soft_r is None else soft_r)
+        soft_w = np.where(use, config.doubtful_data_weight * grid.doubtful_weight,
+                          0.0 if soft_w is None else soft_w)
     tension = (spacing_mm / config.tension_mm) ** 2 if config.tension_mm > 0 else 0.0
     occluding = occluding_rim(r, new | border, config.occluding_slope * spacing_mm,
                               int(config.occluding_max_mm2 / cell_mm2))
@@ -304,7 +319,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     # behind them in the rim quadric the tension pulls towards
     behind = ndimage.binary_dilation(occluding, iterations=3)
     r = np.where(occluding, r, fair_fill(np.where(occluding, np.nan, r), new | border, config.fair_order,
-                                         grid.weak_radius, soft_w, tension, behind))
+                                         soft_r, soft_w, tension, behind))
     new &= np.isfinite(r)
     out = replace(grid, radius=r, filled=grid.filled | new)
     # the paper's check: a grown triangle must not overlap its neighbours. In the (φ, ψ) domain grid
@@ -321,7 +336,7 @@ def edit_grid(grid: SphereGrid, spacing_mm: float, config: EditConfig) -> EditRe
     n_new = len(tris)
     report: dict[str, object] = {"islands_removed": islands, "gap_cells_bridged": int((closed & ~kept).sum()),
               "weak_border_cells_faired": int((border & np.isfinite(r)).sum()),
-              "occluding_rim_cells": int(occluding.sum()),
+              "occluding_rim_cells": int(occluding.sum()), "cells_on_doubtful_data": int(use.sum()),
               "holes_filled": int(n_holes), "cells_filled": int(new.sum()),
               "largest_hole_mm2": float(hole_sizes.max()) if len(hole_sizes) else 0.0,
               "holes_over_limit": int((hole_sizes > config.max_hole_mm2).sum()),

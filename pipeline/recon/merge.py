@@ -14,7 +14,8 @@ quadric of that view's depth image instead (``resample="quadric"``): a 3×3 fit 
 interpolating, for lip, lid and nostril rims) blended into a 5×5 fit (which also averages the
 noise) wherever the 5×5 fit's residual shows the window is smooth. Cells whose summed confidence
 stays low (every view grazing or at its border) are left to the hole filling (stage 5), which
-holds them softly to their fused radius (``SphereGrid.weak_radius``).
+holds them softly to their fused radius (``SphereGrid.weak_radius``); so are the spike stage's
+doubtful samples, resampled apart where no view measured a cell (``SphereGrid.doubtful_radius``).
 """
 
 from __future__ import annotations
@@ -75,7 +76,10 @@ class SphereGrid:
 
     radius: (H, W) mm, NaN where no data; weight: (H, W) summed confidence; filled: (H, W) cells
     whose radius was made by model editing rather than measured; weak_radius: (H, W) the fused
-    radius of cells left out for too little confidence (NaN elsewhere), soft data for the filling.
+    radius of cells left out for too little confidence (NaN elsewhere), soft data for the filling;
+    doubtful_radius / doubtful_weight: (H, W) mm / summed confidence of the views' doubtful samples
+    (`spikes.SpikeResult.doubtful`) in cells with neither measured nor weak data (NaN / 0 elsewhere),
+    soft data for the filling of interior holes only.
     """
 
     centre: F64
@@ -86,6 +90,8 @@ class SphereGrid:
     weight: F64
     filled: NDArray[np.bool_]
     weak_radius: F64 | None = None
+    doubtful_radius: F64 | None = None
+    doubtful_weight: F64 | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -427,11 +433,42 @@ class MergeResult:
     report: dict[str, object]
 
 
-def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: MergeConfig) -> MergeResult:
-    """Stage 4. meshes in their scanner frames, poses model_from_scanner (4×4). Returns the fused grid."""
+def _fuse(R: F64, W: F64, config: MergeConfig) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """Per cell, the weighted mean radius (mm) of the views (stacked (V, H, W), weights 0 where a view
+    has none) within ``outlier_mm`` of the most confident one: (radius, the views' weights in it,
+    agreement with the most confident view)."""
+    best = np.take_along_axis(R, np.argmax(W, axis=0)[None], 0)[0]
+    agree = np.abs(R - best) <= config.outlier_mm
+    W = np.where(agree & np.isfinite(R), W, 0.0)
+    if config.blend == "uniform":
+        W = (W > 0).astype(np.float64)
+    elif config.blend == "best":
+        W = np.where(np.arange(len(W))[:, None, None] == np.argmax(W, axis=0)[None], W, 0.0)
+    elif config.blend != "weighted":
+        raise ValueError(f"merge blend must be weighted, uniform or best, got {config.blend!r}")
+    wsum = W.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fused = np.where(wsum > 0, np.nansum(np.where(W > 0, R, 0.0) * W, axis=0) / wsum, np.nan)
+    return fused, W, agree
+
+
+def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: MergeConfig,
+                doubtful: dict[str, RangeMesh] | None = None) -> MergeResult:
+    """Stage 4. meshes in their scanner frames, poses model_from_scanner (4×4). Returns the fused grid.
+    doubtful: per view, the triangles of its doubtful samples (`spikes.doubtful_mesh`), resampled
+    linearly into the grid's doubtful data where no view measured a cell."""
     centre, phi0, psi0, step, h, w, r_max = grid_frame(meshes, poses, config)
     renderer = Renderer(w, h)
+    doubtful_r, doubtful_w = [], []
     try:
+        for v, m in (doubtful or {}).items():
+            if len(m.faces):
+                verts = apply(poses[v], np.nan_to_num(m.points.reshape(-1, 3)))
+                rad, wt, tri = rasterize_on_grid(renderer, verts, m.faces, m.confidence.ravel(), centre,
+                                                 phi0, psi0, step, r_max)
+                ok = (tri >= 0) & (wt > config.min_weight)
+                doubtful_r.append(np.where(ok, rad, np.nan))
+                doubtful_w.append(np.where(ok, wt, 0.0))
         radii, weights = {}, {}
         for v, m in meshes.items():
             verts = apply(poses[v], np.nan_to_num(m.points.reshape(-1, 3)))
@@ -451,32 +488,29 @@ def merge_views(meshes: dict[str, RangeMesh], poses: dict[str, F64], config: Mer
     finally:
         renderer.release()
     R = np.stack(list(radii.values()))
-    W = np.stack(list(weights.values()))
-    best = np.take_along_axis(R, np.argmax(W, axis=0)[None], 0)[0]
-    agree = np.abs(R - best) <= config.outlier_mm
-    W = np.where(agree & np.isfinite(R), W, 0.0)
-    if config.blend == "uniform":
-        W = (W > 0).astype(np.float64)
-    elif config.blend == "best":
-        W = np.where(np.arange(len(W))[:, None, None] == np.argmax(W, axis=0)[None], W, 0.0)
-    elif config.blend != "weighted":
-        raise ValueError(f"merge blend must be weighted, uniform or best, got {config.blend!r}")
+    fused, W, agree = _fuse(R, np.stack(list(weights.values())), config)
     wsum = W.sum(0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fused = np.where(wsum > 0, np.nansum(np.where(W > 0, R, 0.0) * W, axis=0) / wsum, np.nan)
     if config.smooth_mm > 0:
         fused = smooth_radius(fused, wsum, config.smooth_mm / config.spacing_mm)
     weak = np.isfinite(fused) & (wsum < config.min_total_weight)
     weak_radius = np.where(weak, fused, np.nan)
-    fused = np.where(weak, np.nan, fused)
     n_views = np.where(weak, 0, (W > 0).sum(0))
+    d_radius, d_weight = None, None
+    if doubtful_r:
+        d_radius, Wd, _ = _fuse(np.stack(doubtful_r), np.stack(doubtful_w), config)
+        d_radius = np.where(np.isfinite(fused), np.nan, d_radius)
+        d_weight = np.where(np.isfinite(d_radius), Wd.sum(0), 0.0)
+    fused = np.where(weak, np.nan, fused)
     grid = SphereGrid(centre=centre, phi0=phi0, psi0=psi0, step=step, radius=fused, weight=wsum,
-                      filled=np.zeros(fused.shape, dtype=bool), weak_radius=weak_radius)
+                      filled=np.zeros(fused.shape, dtype=bool), weak_radius=weak_radius,
+                      doubtful_radius=d_radius, doubtful_weight=d_weight)
     report = {"grid_shape": [h, w], "spacing_mm": config.spacing_mm, "step_deg": float(np.degrees(step)),
               "cells_measured": int(np.isfinite(fused).sum()),
               "cells_by_view_count": {str(k): int((n_views == k).sum()) for k in range(1, len(meshes) + 1)},
               "cells_rejected_as_outliers": int((~agree & np.isfinite(R)).sum()),
-              "cells_below_min_weight": int(weak.sum()), "resample": config.resample}
+              "cells_below_min_weight": int(weak.sum()),
+              "cells_with_doubtful_data": 0 if d_radius is None else int(np.isfinite(d_radius).sum()),
+              "resample": config.resample}
     return MergeResult(grid=grid, per_view_radius=radii, per_view_weight=weights, report=report)
 
 

@@ -120,13 +120,13 @@ def _markdown(rep: dict[str, Any], files: dict[str, str]) -> str:
          f"Total time {t.get('total', 0):.2f} s. Views: "
          + ", ".join(f"{k} ({v})" for k, v in rep["session"]["views"].items()), ""]
     L += ["## 1–2. Range meshes and spike correction", "",
-          "| view | samples | triangles | re-scan | spikes removed | refilled | deleted |",
-          "|---|---|---|---|---|---|---|"]
+          "| view | samples | triangles | re-scan | spikes removed | refilled | deleted | doubtful (hole data) |",
+          "|---|---|---|---|---|---|---|---|"]
     for n, d in fig["range_mesh"].items():
         s, r = fig["spikes"][n], fig["rescan"][n]
         rescan = f"{r['replaced']} replaced, {r['averaged']} averaged" if r["used"] else f"not used: {r['why']}"
         L.append(f"| {n} | {d['samples']} | {d['triangles']} | {rescan} | {s['removed']} | {s['refilled']} "
-                 f"| {s['deleted']} |")
+                 f"| {s['deleted']} | {s['doubtful']} |")
     L += [""] + [f"![{k}]({v})" for k, v in files.items() if k.startswith("view_")] + [""]
     L += ["## 3. Registration", "", "| view | landmarks | landmark RMS (mm) | Powell vs Kabsch (°, mm) |",
           "|---|---|---|---|"]

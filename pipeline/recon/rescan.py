@@ -159,4 +159,4 @@ def with_means(spikes: SpikeResult, mean_mm: F64, mesh_config: RangeMeshConfig) 
     out = mesh_from_points(mesh.points * scale[..., None], mesh_config, mesh.noise_mm)
     valid = np.isfinite(out.points[..., 2])
     return SpikeResult(mesh=out, removed=spikes.removed, refilled=spikes.refilled, deleted=spikes.deleted,
-                       excluded=valid & ~spikes.removed & (out.confidence == 0))
+                       excluded=valid & ~spikes.removed & (out.confidence == 0), doubtful=spikes.doubtful)

@@ -41,7 +41,7 @@ from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
 from pipeline.recon.register import IcpView, Registration, RegistrationConfig, prepare_icp_view, register
 from pipeline.recon.rescan import RescanConfig, RescanResult, combine_rescan, with_means
-from pipeline.recon.spikes import SpikeConfig, SpikeResult, remove_spikes
+from pipeline.recon.spikes import SpikeConfig, SpikeResult, doubtful_mesh, remove_spikes
 from pipeline.recon.texture import TextureConfig, TextureResult, ViewImage, build_texture
 from pipeline.session_format import Session
 
@@ -222,13 +222,15 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     spike_excluded: dict[str, NDArray[np.bool_]] = {}
     raw_meshes: dict[str, RangeMesh] = {}  # before the spike stage: the free-space stage may put samples back
     replaced: dict[str, NDArray[np.bool_]] = {}  # scan samples in front of their re-scan: spikes
+    doubtful: dict[str, NDArray[np.bool_]] = {}  # removed, but evidence for the hole filling
+    means: dict[str, NDArray[np.float64]] = {}  # the two scans' mean depth where they agree
     figures["rescan"], figures["range_mesh"], figures["spikes"] = {}, {}, {}
     for v in views:
         cr, k0, _ = timed("rescan", lambda v=v: cache.run(
             f"rescan_{v.name}", cfg.rescan, {"range": v.range_sha, "rescan": v.rescan_sha},
             lambda: combine_rescan(v.range_mm, v.rescan_mm, cfg.rescan)))
         assert isinstance(cr, RescanResult)
-        replaced[v.name] = cr.replaced
+        replaced[v.name], means[v.name] = cr.replaced, cr.mean_mm
         figures["rescan"][v.name] = cr.figures
         rm, k1, _ = timed("range_mesh", lambda v=v, cr=cr, k0=k0: cache.run(
             f"rangemesh_{v.name}", cfg.range_mesh, {"rescan": k0, "calibration": cal_hash},
@@ -240,7 +242,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         assert isinstance(sr, SpikeResult)
         meshes[v.name], spike_keys[v.name], spike_masks[v.name] = sr.mesh, k2, sr.removed
         raw_meshes[v.name] = rm
-        spike_excluded[v.name] = sr.excluded
+        spike_excluded[v.name], doubtful[v.name] = sr.excluded, sr.doubtful
         figures["range_mesh"][v.name] = {"samples": int(np.isfinite(v.range_mm).sum()), "triangles": len(rm.faces)}
         figures["spikes"][v.name] = {"removed": int(sr.removed.sum()), "refilled": sr.refilled, "deleted": sr.deleted}
     # 3. registration
@@ -275,17 +277,22 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
         # with samples put back, the free-space stage's list is complete
         spike_excluded[n] = (fs.excluded[n] if fs.restored[n].any() else spike_excluded[n] | fs.excluded[n]) \
             & ~spike_masks[n]
+        doubtful[n] &= spike_masks[n]  # not those another view confirmed (put back)
         spike_masks[n] |= replaced[n]
         spike_excluded[n] &= ~spike_masks[n]
         figures["spikes"][n].update({"removed": int(spike_masks[n].sum()),  # re-scan, stage 2 or free space
                                      "rescan_replaced": int(replaced[n].sum()),
                                      "free_space_removed": int(fs.removed[n].sum()),
                                      "free_space_refilled": fs.refilled[n],
-                                     "confirmed_restored": int(fs.restored[n].sum())})
+                                     "confirmed_restored": int(fs.restored[n].sum()),
+                                     "doubtful": int(doubtful[n].sum())})
     # 4. merge
+    use_doubtful = cfg.edit.doubtful_data_weight > 0  # else not resampled at all
     mr, k_merge, _ = timed("merge", lambda: cache.run(
-        "merge", cfg.merge, {"registration": k_reg, "freespace": k_fs},
-        lambda: _merge_small(merge_views(meshes, reg.T_final, cfg.merge))))
+        "merge", (cfg.merge, use_doubtful), {"registration": k_reg, "freespace": k_fs},
+        lambda: _merge_small(merge_views(meshes, reg.T_final, cfg.merge, {
+            n: doubtful_mesh(meshes[n], _at_mean(raw_meshes[n].points, means[n]), d, cfg.range_mesh)
+            for n, d in doubtful.items() if use_doubtful and d.any()}))))
     assert isinstance(mr, MergeResult)
     figures["merge"] = mr.report
     # 5. editing
@@ -323,6 +330,14 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     result = ReconResult(out, model, report, reg, meshes, spike_masks, spike_excluded, fm, er, tr)
     timed("outputs", lambda: _write_outputs(out, result, K, cfg, t_start))
     return result
+
+
+def _at_mean(points: NDArray[np.float64], mean_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Scanner-frame points (H, W, 3, mm) moved along their rays to the two scans' mean depth where
+    there is one."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(np.isfinite(mean_mm), mean_mm / points[..., 2], 1.0)
+    return points * scale[..., None]
 
 
 def _merge_small(mr: MergeResult) -> MergeResult:

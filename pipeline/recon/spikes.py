@@ -43,12 +43,14 @@ local surface z(u, v) predicted from its neighbours alone, and only in one direc
   removed, pooled, 0.71 → 0.74–0.75 %).
 
 Spikes are moved along their ray onto the fitted surface (closing the one-sample holes they would
-leave); where the fit is not trusted they are deleted.
+leave); where the fit is not trusted they are deleted. Those the re-scan confirms beside a missing
+sample, where the fits extrapolate across the gap, are *doubtful*: at the nostril rims most of them
+are good samples, so the hole filling (stage 5) takes the surface they make as soft data.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -136,6 +138,9 @@ class SpikeResult:
     refilled: int
     deleted: int
     excluded: BoolGrid  # (H, W) other samples in no triangle of the output (not surface)
+    # (H, W) removed samples the re-scan confirms beside a missing sample, where the fits that judged
+    # them extrapolate across the gap: out of the surface, but evidence for filling the hole there
+    doubtful: BoolGrid
 
 
 @dataclass
@@ -380,11 +385,10 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     # of the 5×5 fit: two independent leanings, each alone too weak
     lean = np.zeros_like(valid) if leaning is None else in_mesh & fit_ok & leaning & (surface - z > config.leaning_mm)
     flagged |= lean
-    if confirmed is not None:
-        # beside a missing sample the 5×5 fit extrapolates across the gap: not a measure there
-        border = ndimage.binary_dilation(~valid, np.ones((3, 3))) & valid
-        sure = confirmed if leaning is None else confirmed & ~leaning
-        flagged &= ~(sure & ~border & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
+    # beside a missing sample the 5×5 fit extrapolates across the gap: not a measure there
+    border = ndimage.binary_dilation(~valid, np.ones((3, 3))) & valid
+    sure = np.zeros_like(valid) if confirmed is None else confirmed if leaning is None else confirmed & ~leaning
+    flagged &= ~(sure & ~border & np.isfinite(surface) & ~(surface - z > config.confirmed_mm))
     lonely = valid & in_mesh & ~flagged & (fit.support < config.min_support) & (med - z > 2 * config.min_mm)
     # a fit that disagrees with the 3×3 median is not trusted for refilling: delete instead
     refill = flagged & (np.abs(fit.pred - med) <= np.maximum(thr, 2 * config.min_mm))
@@ -412,7 +416,15 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     noise = _window_mean(np.where(flagged, np.nan, fit.rms), 5)
     out = mesh_from_points(new, mesh_config, noise)
     return SpikeResult(mesh=out, removed=flagged, refilled=int(refill.sum()), deleted=int(lonely.sum()),
-                       excluded=valid & ~flagged & (out.confidence == 0))
+                       excluded=valid & ~flagged & (out.confidence == 0), doubtful=flagged & border & sure)
+
+
+def doubtful_mesh(kept: RangeMesh, raw_points: F64, doubtful: BoolGrid, mesh_config: RangeMeshConfig) -> RangeMesh:
+    """The surface the doubtful samples (`SpikeResult.doubtful`) would make: the kept mesh (scanner
+    frame, mm) with them put back at ``raw_points`` (H, W, 3), only its triangles with a doubtful
+    corner."""
+    m = mesh_from_points(np.where(doubtful[..., None], raw_points, kept.points), mesh_config, kept.noise_mm)
+    return replace(m, faces=m.faces[doubtful.ravel()[m.faces].any(axis=1)])
 
 
 def recheck_beside(z: F64, removed: BoolGrid, noise_mm: F64, in_mesh: BoolGrid, config: SpikeConfig,
