@@ -7,7 +7,14 @@ import numpy as np
 
 from pipeline.geometry import Intrinsics, homogeneous, invert, rot_y
 from pipeline.recon.merge import SphereGrid, grid_mesh
-from pipeline.recon.texture import TextureConfig, ViewImage, build_texture, harmonic_fill, occluded
+from pipeline.recon.texture import (
+    TextureConfig,
+    ViewImage,
+    build_texture,
+    harmonic_fill,
+    occluded,
+    pixel_points,
+)
 from pipeline.render import Renderer
 
 K = Intrinsics.for_field_of_view(17.0)
@@ -135,3 +142,36 @@ def test_texel_normals_are_smooth_across_triangle_edges() -> None:
     # facets of 0.7° (median) gone; what remains is at the border, where vertex normals are one-sided
     assert np.median(ang) < 0.05 and np.percentile(ang, 90) < 0.3
     assert np.median(ang_face) > 0.5
+
+
+def test_pixel_points_lie_on_the_triangles_a_render_shows_at_those_pixels() -> None:
+    """The points a view's pixel centres show on chosen triangles (how a triangle none of whose texels
+    is seen gets its colour): on each triangle's plane, inside it, projecting back to a pixel centre."""
+    g = fin_grid()
+    v, f, _ = grid_mesh(g)
+    f = f.astype(np.int64)
+    T_s_m = homogeneous(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0])) @ homogeneous(
+        rot_y(55.0), np.zeros(3))
+    ren = Renderer(400, 400)
+    try:
+        rr = ren.render(v, f, K.rgb(), T_cam_from_mesh=T_s_m, normals=np.zeros_like(v), outputs=("tri_id",))
+    finally:
+        ren.release()
+    assert rr.tri_id is not None
+    shown = np.unique(rr.tri_id[rr.tri_id >= 0])
+    wanted = np.zeros(len(f), dtype=bool)
+    wanted[shown[::7]] = True
+    q, t = pixel_points(rr.tri_id, wanted, v, f, invert(T_s_m), K.rgb())
+    assert len(q) > 100 and wanted[t].all() and set(t.tolist()) == set(shown[::7].tolist())
+    a, b, c = v[f[t, 0]], v[f[t, 1]], v[f[t, 2]]
+    n = np.cross(b - a, c - a)
+    assert np.abs(np.sum((q - a) * n, axis=1) / np.linalg.norm(n, axis=1)).max() < 1e-6
+    # barycentric coordinates within the triangle (a pixel centre it covers)
+    m = np.stack([b - a, c - a], axis=2)
+    mt = np.transpose(m, (0, 2, 1))
+    w = np.linalg.solve(mt @ m, (mt @ (q - a)[:, :, None]))[..., 0]
+    assert w.min() > -0.01 and w.sum(axis=1).max() < 1.01  # the rasteriser rounds at edges
+    ps = q @ T_s_m[:3, :3].T + T_s_m[:3, 3]
+    K2 = K.rgb()
+    uv = np.stack([K2.fx * ps[:, 0] / ps[:, 2] + K2.cx, K2.fy * ps[:, 1] / ps[:, 2] + K2.cy], axis=1)
+    assert np.abs(uv - np.rint(uv)).max() < 1e-6

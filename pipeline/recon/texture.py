@@ -16,11 +16,13 @@ stretch is reported. Each texel is placed on the final mesh by rendering the mes
   colour, and views agree where they overlap instead of carrying their own shading into the blend.
 
 Triangles that hold no texel centre are read through the texel nearest their UV centroid; at the
-chart's border that texel is sampled at the triangle's centroid. Texels on the mesh that no view
-sees (back-facing to every camera or hidden in all views) are inpainted by a harmonic fill on the
-surface from the seen texels around them; the triangles with none of their texels seen are
-reported as ``inpainted`` with their count and area. The margin off the chart is padded with the
-nearest texel's colour.
+chart's border that texel is sampled at the triangle's centroid. A triangle none of whose texels
+any view sees may still show in a view's render elsewhere on it (a wall facing sideways, which the
+atlas squeezes into a texel or two whose centres are hidden): its unseen texels take the colour of
+the pixels that show it. Texels on the mesh that no view sees (back-facing to every camera or
+hidden in all views) are inpainted by a harmonic fill on the surface from the seen texels around
+them; the triangles with none of their texels seen are reported as ``inpainted`` with their count
+and area. The margin off the chart is padded with the nearest texel's colour.
 """
 
 from __future__ import annotations
@@ -215,6 +217,60 @@ def smooth_normals(vertices: F64, faces: NDArray[np.int64], uv: F64, tri: NDArra
     return out
 
 
+def sample_view(view: ViewImage, depth: F64, pts: F64, nrm: F64, K: Intrinsics, config: TextureConfig
+                ) -> tuple[F64, F64, F64]:
+    """Colour (N, 3; de-lit if ``config.delight``), weight (N,) and Lambertian shading (N,) of
+    model-frame points ``pts`` with unit normals ``nrm`` in one view, ``depth`` (400×400, mm) the
+    final mesh rendered from its camera (intrinsics K)."""
+    T_s_from_m = invert(view.T_model_from_scanner)
+    ps = apply(T_s_from_m, pts)
+    uvp = project_points(ps, K)
+    ui, vi = np.rint(uvp[:, 0]).astype(int), np.rint(uvp[:, 1]).astype(int)
+    inimg = (ui >= 0) & (vi >= 0) & (ui < 400) & (vi < 400)
+    zmap = depth[np.clip(vi, 0, 399), np.clip(ui, 0, 399)]
+    ray = ps / np.linalg.norm(ps, axis=1, keepdims=True)
+    cosv = -np.sum((nrm @ T_s_from_m[:3, :3].T) * ray, axis=1)
+    visible = inimg & ~occluded(zmap, ps[:, 2], cosv, K.fx, config.depth_tol_mm)
+    # distance (RGB px) to a depth discontinuity or the silhouette in the render
+    dz = np.nan_to_num(depth, nan=1e6)
+    gy, gx = np.abs(np.diff(dz, axis=0, prepend=dz[:1])), np.abs(np.diff(dz, axis=1, prepend=dz[:, :1]))
+    edge = (np.maximum(gx, gy) > 4.0) | ~np.isfinite(depth)
+    dist = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
+    ramp = np.clip(dist[np.clip(vi, 0, 399), np.clip(ui, 0, 399)] / config.edge_ramp_px, 0.0, 1.0)
+    # oblique or edge points get a tiny weight, not zero, so a point any view sees is textured
+    w = np.where(visible & (cosv > 0), np.where(cosv > config.min_cos, 1.0, 1e-3)
+                 * np.clip(cosv, 1e-3, 1) ** config.angle_power * np.maximum(ramp, 1e-2), 0.0)
+    c = np.zeros((len(pts), 3))
+    seen = w > 0
+    c[seen] = bilinear(view.rgb, uvp[seen])
+    n_cam = nrm @ T_s_from_m[:3, :3].T
+    shade = np.full(len(n_cam), config.ambient)
+    for ldir, inten in config.lights:
+        ld = np.asarray(ldir, dtype=np.float64)
+        shade += inten * np.clip(n_cam @ (ld / np.linalg.norm(ld)), 0.0, None)
+    if config.delight:
+        c = c / np.maximum(shade, 0.05)[:, None]
+    return c, w, shade
+
+
+def pixel_points(tri_id: NDArray[np.int32], wanted: NDArray[np.bool_], vertices: F64, faces: NDArray[np.int64],
+                 T_model_from_scanner: F64, K: Intrinsics) -> tuple[F64, NDArray[np.int64]]:
+    """Model-frame points (N, 3) where the pixel centres' rays of a ``tri_id`` render (400×400, −1 off
+    the mesh) meet the ``wanted`` (M,) triangles they show, and those triangles' indices (N,)."""
+    vi, ui = np.nonzero(tri_id >= 0)
+    t = tri_id[vi, ui].astype(np.int64)
+    keep = wanted[t]
+    vi, ui, t = vi[keep], ui[keep], t[keep]
+    T_s_from_m = invert(T_model_from_scanner)
+    a, b, c = (apply(T_s_from_m, vertices[faces[t, k]]) for k in range(3))
+    n = np.cross(b - a, c - a)
+    ray = np.stack([(ui - K.cx) / K.fx, (vi - K.cy) / K.fy, np.ones(len(ui))], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.sum(n * a, axis=1) / np.sum(n * ray, axis=1)
+    ok = np.isfinite(s) & (s > 0)
+    return apply(T_model_from_scanner, ray[ok] * s[ok, None]), t[ok]
+
+
 def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, views: list[ViewImage],
                   K_range: Intrinsics, config: TextureConfig) -> TextureResult:
     """Stage 7. vertices/faces: final mesh, model frame; views: RGB images with their final poses."""
@@ -255,45 +311,18 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     pts = np.concatenate([P[inside], vertices[faces[margin_tri]].mean(axis=1)])
     nrm = np.concatenate([N[inside], fn[margin_tri]])
     K = K_range.rgb()
-    cols, wts, shades = [], [], []
+    cols, wts, shades, renders = [], [], [], []
     ren = Renderer(400, 400)
     try:
         for view in views:
-            T_s_from_m = invert(view.T_model_from_scanner)
-            rr = ren.render(vertices, faces, K, T_cam_from_mesh=T_s_from_m, normals=np.zeros_like(vertices),
-                            outputs=("depth",))
-            assert rr.depth_mm is not None
-            depth = rr.depth_mm.astype(np.float64)
-            ps = apply(T_s_from_m, pts)
-            uvp = project_points(ps, K)
-            ui, vi = np.rint(uvp[:, 0]).astype(int), np.rint(uvp[:, 1]).astype(int)
-            inimg = (ui >= 0) & (vi >= 0) & (ui < 400) & (vi < 400)
-            zmap = depth[np.clip(vi, 0, 399), np.clip(ui, 0, 399)]
-            ray = ps / np.linalg.norm(ps, axis=1, keepdims=True)
-            cosv = -np.sum((nrm @ T_s_from_m[:3, :3].T) * ray, axis=1)
-            visible = inimg & ~occluded(zmap, ps[:, 2], cosv, K.fx, config.depth_tol_mm)
-            # distance (RGB px) to a depth discontinuity or the silhouette in the render
-            dz = np.nan_to_num(depth, nan=1e6)
-            gy, gx = np.abs(np.diff(dz, axis=0, prepend=dz[:1])), np.abs(np.diff(dz, axis=1, prepend=dz[:, :1]))
-            edge = (np.maximum(gx, gy) > 4.0) | ~np.isfinite(depth)
-            dist = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
-            ramp = np.clip(dist[np.clip(vi, 0, 399), np.clip(ui, 0, 399)] / config.edge_ramp_px, 0.0, 1.0)
-            # oblique or edge texels get a tiny weight, not zero, so a texel any view sees is textured
-            w = np.where(visible & (cosv > 0), np.where(cosv > config.min_cos, 1.0, 1e-3)
-                         * np.clip(cosv, 1e-3, 1) ** config.angle_power * np.maximum(ramp, 1e-2), 0.0)
-            c = np.zeros((len(uvp), 3))
-            seen = w > 0
-            c[seen] = bilinear(view.rgb, uvp[seen])
-            if config.delight:
-                n_cam = nrm @ T_s_from_m[:3, :3].T
-                shade = np.full(len(n_cam), config.ambient)
-                for ldir, inten in config.lights:
-                    ld = np.asarray(ldir, dtype=np.float64)
-                    shade += inten * np.clip(n_cam @ (ld / np.linalg.norm(ld)), 0.0, None)
-                c = c / np.maximum(shade, 0.05)[:, None]
-                shades.append(shade)
+            rr = ren.render(vertices, faces, K, T_cam_from_mesh=invert(view.T_model_from_scanner),
+                            normals=np.zeros_like(vertices), outputs=("depth", "tri_id"))
+            assert rr.depth_mm is not None and rr.tri_id is not None
+            renders.append((rr.depth_mm.astype(np.float64), rr.tri_id))
+            c, w, shade = sample_view(view, renders[-1][0], pts, nrm, K, config)
             cols.append(c)
             wts.append(w)
+            shades.append(shade)
     finally:
         ren.release()
     names = [v.name for v in views]
@@ -322,6 +351,31 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
     covered = np.zeros(th * tw, dtype=bool)
     tex[sample_texel] = C
     covered[sample_texel[wsum > 0]] = True
+    # a triangle none of whose texels a view sees can still show in a view elsewhere (a wall that the
+    # atlas squeezes into a texel or two, their centres hidden): its unseen texels take the colour of
+    # the pixels where the views show it
+    tri_of = np.where(inside, tri, -1).ravel()
+    unseen = np.ones(len(faces), dtype=bool)
+    unseen[tri_of[covered & (tri_of >= 0)]] = False
+    unseen[small] &= ~covered[small_texel]
+    hits = [pixel_points(tid, unseen, vertices, faces, v.T_model_from_scanner, K)
+            for v, (_, tid) in zip(views, renders, strict=True)]
+    Q, tq = np.concatenate([h[0] for h in hits]), np.concatenate([h[1] for h in hits])
+    rescued = np.zeros(len(faces), dtype=bool)
+    if len(Q):
+        acc, wq = np.zeros((len(faces), 3)), np.zeros(len(faces))
+        for k, view in enumerate(views):
+            c, w, _ = sample_view(view, renders[k][0], Q, fn[tq], K, config)
+            acc += np.stack([np.bincount(tq, w * c[:, j] * gains[names[k]][j], len(faces)) for j in range(3)], axis=1)
+            wq += np.bincount(tq, w, len(faces))
+        rescued = wq > 0
+        colour = brightness * acc / np.maximum(wq, 1e-12)[:, None]
+        texels = np.flatnonzero(~covered & (tri_of >= 0) & rescued[np.maximum(tri_of, 0)])
+        tex[texels] = colour[tri_of[texels]]
+        covered[texels] = True
+        sm = rescued[small] & ~covered[small_texel]
+        tex[small_texel[sm]] = colour[small[sm]]
+        covered[small_texel[sm]] = True
     # texels on the mesh that no view sees are inpainted from the seen ones around them; the
     # margin off the chart is padded with the nearest colour
     tex2 = harmonic_fill(tex.reshape(th, tw, 3), covered.reshape(th, tw), inside, P)
@@ -336,6 +390,7 @@ def build_texture(vertices: F64, faces: NDArray[np.int64], grid: SphereGrid, vie
               "texels_on_mesh": int(inside.sum()), "texels_inpainted": int((inside.ravel() & ~covered).sum()),
               "triangles_inpainted": int(inpainted.sum()), "inpainted_area_mm2": float(area[inpainted].sum()),
               "triangles_below_texel": int(len(small)), "border_triangles_sampled": int(len(margin_tri)),
+              "triangles_coloured_from_pixels": int(rescued.sum()),
               "exposure_gains": gains, "delight_brightness": brightness,
               "texels_by_view": {n: int((w > 0).sum()) for n, w in zip(names, wts, strict=True)}}
     return TextureResult(uv=uv, texture=tex8, report=report, inpainted=inpainted)
