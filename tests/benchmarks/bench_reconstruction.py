@@ -3,7 +3,8 @@ simulated subjects (wall time of `reconstruct` in this process, `wall_s`, and of
 `station reprocess` command run as a child process, `command_wall_s`; a forked child's peak RSS
 counts the parent's pages, so memory is this process's peak).
 Prints JSON. Run: ``.venv/bin/python tests/benchmarks/bench_reconstruction.py [--seeds 1 2 3]``;
-``--spikes-only`` prints the spike figures alone (fast enough for many subjects, e.g. ``--seeds 101 … 140``).
+``--spikes-only`` prints the spike figures alone (fast enough for many subjects, e.g. ``--seeds 101 … 140``);
+``--fill-only [--config FILE]`` the filled patches' figures alone, with a reprocess config's settings.
 
 Per subject it writes simulated sessions (0.1 mm depth noise, 1 px clicks, 0.3 mm wrinkle; exact
 clicks; and two with head motion between views (σ 2 mm, 1.5° per view) for the landmark figures:
@@ -389,6 +390,32 @@ def spikes_only(seeds: list[int], work: Path, rescan: bool = True) -> dict[str, 
         "subjects_good_removed_below_1pc": sum(g < 0.01 for g in good)}}
 
 
+def fill_only(seeds: list[int], work: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The filled patches' figures alone over many subjects, with the given config sections (as in
+    `station reprocess --config`): filled vertices, their RMS against the truth (all, and outside the
+    nostril openings) and the face triangles the texture inpaints; per subject and the worst."""
+    from pipeline.recon.run import config_from_dict
+    cfg = config_from_dict({**overrides, "report_images": False, "reduction_figures": False})
+    subs: dict[str, Any] = {}
+    for seed in seeds:
+        root = work / f"s{seed}"
+        truth = benchmark_session(root, seed)
+        res = reconstruct(read_session(root), work / f"out{seed}", cfg, use_cache=False)
+        fm, m = res.full_mesh, res.model
+        d = ev.signed_offsets(head_frame(res, truth, fm.vertices), truth.vertices_head, truth.faces)
+        face_tri = face_region(truth, head_frame(res, truth, m.vertices[m.faces].mean(axis=1)))
+        subs[str(seed)] = {"filled_vertices": int(fm.filled.sum()),
+                           "filled_rms_mm": float(np.sqrt(np.mean(d[fm.filled] ** 2))),
+                           "filled_outside_nostrils_rms_mm": accuracy_fill(res, truth),
+                           "face_triangles_inpainted": int((res.texture.inpainted & face_tri).sum()),
+                           "cells_on_doubtful_data": res.report["figures"]["edit"]["cells_on_doubtful_data"]}
+    rms = [s["filled_rms_mm"] for s in subs.values()]
+    return {"config": overrides, "subjects": subs, "summary": {
+        "subjects": len(subs), "filled_rms_mm_max": max(rms), "filled_rms_mm_mean": float(np.mean(rms)),
+        "subjects_filled_rms_at_most_0.4mm": sum(r <= 0.4 for r in rms),
+        "face_triangles_inpainted_max": max(s["face_triangles_inpainted"] for s in subs.values())}}
+
+
 def pooled_spikes(figures: list[dict[str, Any]]) -> dict[str, float]:
     """Spike and good-sample removal over all the given sessions' views together (`spike_figures`
     of each): the detection rate of the test set as a whole."""
@@ -676,7 +703,16 @@ def main() -> None:
                     help="only the spike figures, e.g. over many subjects never tuned on (--seeds 101 … 140)")
     ap.add_argument("--no-rescan", action="store_true",
                     help="sessions without the views' re-scans (single scans, as before format 1.1)")
+    ap.add_argument("--fill-only", action="store_true",
+                    help="only the filled patches' figures, with --config's settings (e.g. to compare them)")
+    ap.add_argument("--config", type=Path, help="with --fill-only: a JSON config file as for station reprocess")
     args = ap.parse_args()
+    if args.fill_only:
+        overrides = json.loads(args.config.read_text()) if args.config else {}
+        with tempfile.TemporaryDirectory() as tmp:
+            json.dump(fill_only(args.seeds, Path(tmp), overrides), sys.stdout, indent=1)
+        print()
+        return
     if args.spikes_only:
         with tempfile.TemporaryDirectory() as tmp:
             json.dump(spikes_only(args.seeds, Path(tmp), not args.no_rescan), sys.stdout, indent=1)

@@ -5,10 +5,11 @@ session, with numba's JIT (``FACE_RECON_JIT=1``, its cache filled), so that the 
 the series falls on both alike; or (``--compare rescan``) with the views' re-scans used and, alternating,
 not used (``{"rescan": {"enabled": false}}``); or (``--compare landmarks``) with the landmarks'
 robust reweighting and, alternating, without it and with the former 0.3 mm floor
-(``{"registration": {"landmark_loss": "none", "landmark_floor_mm": 0.3}}``); the last two with the
-built kernels. Prints JSON.
+(``{"registration": {"landmark_loss": "none", "landmark_floor_mm": 0.3}}``); or (``--compare doubtful``)
+with the spike stage's doubtful samples resampled and used in the hole filling and, alternating, not
+(``{"edit": {"doubtful_data_weight": 0}}``); the last three with the built kernels. Prints JSON.
 Run: ``.venv/bin/python tests/benchmarks/bench_reprocess_command.py [--seeds 101 102 …] [--repeats 2]
-[--compare jit|rescan|landmarks]``.
+[--compare jit|rescan|landmarks|doubtful]``.
 """
 
 from __future__ import annotations
@@ -37,9 +38,12 @@ def comparisons(work: Path) -> dict[str, dict[str, Mode]]:
     single.write_text(json.dumps({"rescan": {"enabled": False}}))
     plain = work / "plain-landmarks.json"
     plain.write_text(json.dumps({"registration": {"landmark_loss": "none", "landmark_floor_mm": 0.3}}))
+    no_doubtful = work / "no-doubtful.json"
+    no_doubtful.write_text(json.dumps({"edit": {"doubtful_data_weight": 0.0}}))
     return {"jit": {"built": ({}, []), "jit": ({compiled.FORCE_JIT: "1"}, [])},
             "rescan": {"rescan": ({}, []), "single": ({}, ["--config", str(single)])},
-            "landmarks": {"robust": ({}, []), "plain": ({}, ["--config", str(plain)])}}
+            "landmarks": {"robust": ({}, []), "plain": ({}, ["--config", str(plain)])},
+            "doubtful": {"doubtful": ({}, []), "none": ({}, ["--config", str(no_doubtful)])}}
 
 
 def run_command(session: Path, out: Path, mode: Mode) -> tuple[float, float]:
@@ -62,9 +66,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--repeats", type=int, default=2, help="runs per mode and subject")
-    ap.add_argument("--compare", choices=("jit", "rescan", "landmarks"), default="jit",
-                    help="built kernels against the JIT, the re-scans used against not used, or the "
-                         "landmarks' robust reweighting against none")
+    ap.add_argument("--compare", choices=("jit", "rescan", "landmarks", "doubtful"), default="jit",
+                    help="built kernels against the JIT, the re-scans used against not used, the "
+                         "landmarks' robust reweighting against none, or the doubtful samples used in "
+                         "the hole filling against not")
     args = ap.parse_args()
     if compiled.status()[1]:
         raise SystemExit("the kernels are not built for this source: python -m pipeline.recon.build_kernels")
