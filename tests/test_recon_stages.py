@@ -247,6 +247,22 @@ def test_the_reweighting_keeps_no_set_that_leaves_the_rotation_undetermined() ->
     np.testing.assert_allclose(M, M0, atol=1e-9)
 
 
+def test_the_median_witness_keeps_to_its_side_of_a_depth_step() -> None:
+    """The 3×3 median the spike gates compare with takes only neighbours within ``edge_jump_mm`` of
+    the sample: a spike 1 mm in front of a far surface, in a one-pixel gap of a nearer one (a
+    silhouette), stands in front of its own surface's median, not 9 mm behind the nearer one's."""
+    from pipeline.recon.spikes import _median3
+
+    z = np.full((7, 7), 1000.0)
+    z[:, 2] = z[:, 4] = 990.0  # the nearer surface on both sides of column 3
+    z[3, 3] = 999.0  # the spike on the far one
+    med = _median3(z, z, SpikeConfig().edge_jump_mm)
+    assert med[3, 3] == 1000.0 and med[3, 2] == 990.0
+    assert _median3(z, z, np.inf)[3, 3] == 990.0  # all neighbours: the nearer surface's
+    flat = np.full((5, 5), 1000.0)
+    assert np.array_equal(_median3(flat, flat, 3.0), flat)
+
+
 def test_doubtful_samples_are_the_confirmed_removals_beside_a_hole() -> None:
     """A removed sample the re-scan agrees with is doubtful where the fits that judged it extrapolate
     (beside a missing sample): out of the surface, but kept as the surface it would make. Away from

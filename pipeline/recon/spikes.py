@@ -77,7 +77,8 @@ class SpikeConfig:
     (`crease_prediction`) on samples within one pixel of a missing sample or of a 4-neighbour depth
     step over ``edge_jump_mm``: a spike when in front of the straightest grid line's 1-D prediction
     by more than max(``crease_mm``, ``crease_k_sigma`` · σ) (σ: the view's median fit RMS), that
-    line's curvature term being below ``crease_curvature_mm``; crease_interior_mm: the same test's
+    line's curvature term being below ``crease_curvature_mm`` (the 3×3 median, wherever it is used,
+    takes only the neighbours within ``edge_jump_mm`` of the sample); crease_interior_mm: the same test's
     margin on the other samples (0.75 mm there flags fine relief; this one flagged 2 spikes for 4 good
     samples over seven simulated subjects); untrusted_factor: a sample whose fit
     disagrees with its 3×3 median (an extrapolation past a silhouette) is a spike only when in front
@@ -166,9 +167,12 @@ def _shift(a: F64, dv: int, du: int, fill: float = np.nan) -> F64:
     return out
 
 
-def _median3(z: F64) -> F64:
-    """Lower median of the valid samples of each 3×3 neighbourhood (NaN if none)."""
+def _median3(z: F64, centre: F64, step_mm: float) -> F64:
+    """Lower median of the valid samples of each 3×3 neighbourhood of ``z`` (mm) that lie within
+    ``step_mm`` of ``centre``, the sample's own depth (NaN if none): across a depth step the other
+    surface says nothing about the sample, as in the fits."""
     st = np.stack([_shift(z, dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=-1)
+    st = np.where(np.abs(st - centre[..., None]) <= step_mm, st, np.nan)
     n = np.isfinite(st).sum(-1)
     st = np.sort(st, axis=-1)  # NaN last
     k = np.clip((n - 1) // 2, 0, 8)
@@ -361,8 +365,10 @@ def remove_spikes(mesh: RangeMesh, mesh_config: RangeMeshConfig, config: SpikeCo
     fit.pred = np.where(crease, line, fit.pred)
     flagged |= crease
     # too few neighbours for a surface fit (hole borders, silhouettes): judged in front of the 3×3
-    # median, and deleted rather than refilled
-    med = _median3(np.where(valid & ~flagged, z, np.nan))
+    # median, and deleted rather than refilled. The median (a second witness for the rules below)
+    # takes the neighbours on the sample's side of a depth step only: at a silhouette the nearer
+    # surface put it in front of a spike on the farther one, and the gates then kept the spike
+    med = _median3(np.where(valid & ~flagged, z, np.nan), z, config.edge_jump_mm)
     contrast = None if rgb is None else reflectance_contrast(rgb, valid)
     if contrast is not None:
         # at a reflectance edge beside a depth edge, where spikes are common, weaker evidence from
