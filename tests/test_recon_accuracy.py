@@ -106,8 +106,7 @@ def test_no_interior_holes_and_filled_patches(run: tuple[Path, SessionTruth, Rec
 def test_spikes(run: tuple[Path, SessionTruth, ReconResult, dict[str, Any]]) -> None:
     s = run[3]["spikes"]
     assert s["injected"] > 200
-    # the 0.99 (this one, with its re-scans: 1.0 at 0.0079 good removed; single scans 0.9928 at
-    # 0.0089), not reached on every subject (docs/reconstruction.md)
+    # the 0.99, met on each of the benchmark's subjects (docs/reconstruction.md, Figures)
     assert s["removed_fraction"] >= 0.99
     assert s["good_removed_fraction"] < 0.01
     # by the injected offset along the ray: the misses are the small ones, at creases and silhouettes
