@@ -141,6 +141,15 @@ def combine_rescan(range_mm: NDArray[np.floating], rescan_mm: NDArray[np.floatin
                          "leaning": int(leaning.sum()), "rescan_spikes": int((both & (d < -T)).sum())})
 
 
+def at_mean(points: F64, mean_mm: F64) -> F64:
+    """Scanner-frame points (H, W, 3, mm) moved along their rays to the depth ``mean_mm`` (H, W, mm)
+    where it is finite (the two scans' mean, ``RescanResult.mean_mm``)."""
+    take = np.isfinite(mean_mm) & np.isfinite(points[..., 2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(take, mean_mm / np.where(take, points[..., 2], 1.0), 1.0)
+    return np.asarray(points * scale[..., None])
+
+
 def with_means(spikes: SpikeResult, mean_mm: F64, mesh_config: RangeMeshConfig) -> SpikeResult:
     """The spike stage's result with every sample it kept and both scans agree on moved along its ray
     to the two scans' mean (``RescanResult.mean_mm``, mm) and the mesh rebuilt. Unchanged when there
@@ -150,13 +159,10 @@ def with_means(spikes: SpikeResult, mean_mm: F64, mesh_config: RangeMeshConfig) 
     registration and resampling error too, and with it divided by √2 that test removed more good
     samples (subject 102: 37 → 59 removals in all)."""
     mesh = spikes.mesh
-    z = mesh.points[..., 2]
-    take = np.isfinite(mean_mm) & np.isfinite(z) & ~spikes.removed
-    if not take.any():
+    mean_kept = np.where(spikes.removed, np.nan, mean_mm)
+    if not (np.isfinite(mean_kept) & np.isfinite(mesh.points[..., 2])).any():
         return spikes
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(take, mean_mm / np.where(take, z, 1.0), 1.0)
-    out = mesh_from_points(mesh.points * scale[..., None], mesh_config, mesh.noise_mm)
+    out = mesh_from_points(at_mean(mesh.points, mean_kept), mesh_config, mesh.noise_mm)
     valid = np.isfinite(out.points[..., 2])
     return SpikeResult(mesh=out, removed=spikes.removed, refilled=spikes.refilled, deleted=spikes.deleted,
                        excluded=valid & ~spikes.removed & (out.confidence == 0), doubtful=spikes.doubtful)

@@ -40,7 +40,7 @@ from pipeline.recon.outputs import ply_bytes
 from pipeline.recon.rangemesh import RangeMesh, RangeMeshConfig, range_to_mesh
 from pipeline.recon.reduce import ReduceConfig, ReduceResult, reduce_mesh, reduction_error
 from pipeline.recon.register import IcpView, Registration, RegistrationConfig, prepare_icp_view, register
-from pipeline.recon.rescan import RescanConfig, RescanResult, combine_rescan, with_means
+from pipeline.recon.rescan import RescanConfig, RescanResult, at_mean, combine_rescan, with_means
 from pipeline.recon.spikes import SpikeConfig, SpikeResult, doubtful_mesh, remove_spikes
 from pipeline.recon.texture import TextureConfig, TextureResult, ViewImage, build_texture
 from pipeline.session_format import Session
@@ -291,7 +291,7 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     mr, k_merge, _ = timed("merge", lambda: cache.run(
         "merge", (cfg.merge, use_doubtful), {"registration": k_reg, "freespace": k_fs},
         lambda: _merge_small(merge_views(meshes, reg.T_final, cfg.merge, {
-            n: doubtful_mesh(meshes[n], _at_mean(raw_meshes[n].points, means[n]), d, cfg.range_mesh)
+            n: doubtful_mesh(meshes[n], at_mean(raw_meshes[n].points, means[n]), d, cfg.range_mesh)
             for n, d in doubtful.items() if use_doubtful and d.any()}))))
     assert isinstance(mr, MergeResult)
     figures["merge"] = mr.report
@@ -330,14 +330,6 @@ def reconstruct(session: Session, out_dir: Path | str, config: ReconConfig | Non
     result = ReconResult(out, model, report, reg, meshes, spike_masks, spike_excluded, fm, er, tr)
     timed("outputs", lambda: _write_outputs(out, result, K, cfg, t_start))
     return result
-
-
-def _at_mean(points: NDArray[np.float64], mean_mm: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Scanner-frame points (H, W, 3, mm) moved along their rays to the two scans' mean depth where
-    there is one."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(np.isfinite(mean_mm), mean_mm / points[..., 2], 1.0)
-    return points * scale[..., None]
 
 
 def _merge_small(mr: MergeResult) -> MergeResult:
